@@ -1,0 +1,35 @@
+"""Typed errors of sparsecraft. Library code raises these; only ``run.py`` turns them into an exit status."""
+
+from __future__ import annotations
+
+
+class SparseCraftError(Exception):
+    """Base class: every error the package raises on purpose derives from it."""
+
+
+class SceneError(SparseCraftError):
+    """A scene cannot be read: a missing folder or file, unreadable image, inconsistent cameras."""
+
+
+class CameraError(SceneError):
+    """A camera is degenerate (singular projection, non-positive focal length, NaN entries)."""
+
+
+class ViewSelectionError(SceneError):
+    """A view index is out of range or a named split is unknown."""
+
+
+class MVSError(SparseCraftError):
+    """Multi-view-stereo cue extraction failed or produced too few points."""
+
+
+class ConfigError(SparseCraftError):
+    """A configuration key is missing, misspelled or has an invalid value."""
+
+
+class CheckpointError(SparseCraftError):
+    """A checkpoint or run directory cannot be read."""
+
+
+class EvaluationError(SparseCraftError):
+    """Evaluation inputs (ground-truth files, meshes) are missing or malformed."""
