@@ -1,0 +1,556 @@
+"""The DTU surface-reconstruction protocol: SparseNeuS mesh cleaning and the DTUeval-python Chamfer.
+
+Cleaning (method.md §8.2, with §0.10's fixes): a mesh in the normalised frame is culled by the training
+views' object masks, by which faces are actually seen, by component size, then mapped to DTU millimetres.
+Evaluation (method.md §8.3): the mesh is sampled at 0.2 mm, radius-downsampled, cropped by the
+observation mask, and compared with the STL ground-truth points.
+
+The ray-hit cull uses trimesh's embree intersector (``mesh.ray.intersects_first``) when embree is
+installed, and otherwise our own face-index rasteriser (:func:`sparsecraft.eval.chamfer.rasterize_first_hit`),
+which answers the same question for one ray per pixel centre. trimesh's pure-numpy intersector is not
+an option without rtree, which is not a dependency.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.io
+import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.csgraph
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from sparsecraft.errors import CameraError, EvaluationError
+from sparsecraft.eval.chamfer import (
+    _mesh_arrays,
+    _points_array,
+    distance_scores,
+    nearest_distances,
+    project_to_pixels,
+    rasterize_first_hit,
+)
+from sparsecraft.scene.cameras import decompose_projection, image_rays
+
+# SparseNeuS cleaning and DTUeval-python defaults.
+MASK_DILATION = 11
+MIN_VIEWS = 2  # "more than minimal_vis = 1" views
+MIN_COMPONENT_FACES = 500
+SAMPLE_DENSITY_MM = 0.2
+DOWNSAMPLE_DENSITY_MM = 0.2
+PATCH_SIZE_MM = 60.0
+MAX_DIST_MM = 20.0
+THRESHOLDS_MM = (1.0, 2.0)
+
+# --- mesh cleaning ------------------------------------------------------------------------------------
+
+
+def ellipse_kernel(size: int) -> np.ndarray:
+    """OpenCV's ``getStructuringElement(MORPH_ELLIPSE, (size, size))`` as a bool (size, size) array.
+
+    Row i spans columns c - dx .. c + dx with c = size // 2 and dx = round(c * sqrt(1 - (i - c)^2 / c^2)),
+    OpenCV's rule (with r = c for a square kernel); the first and last rows keep only the centre.
+    """
+    if size < 1:
+        raise EvaluationError(f"mask dilation size must be >= 1, got {size}")
+    centre = size // 2
+    kernel = np.zeros((size, size), dtype=bool)
+    if centre == 0:
+        kernel[:] = True
+        return kernel
+    for row in range(size):
+        dy = row - centre
+        if abs(dy) > centre:
+            continue
+        dx = int(np.floor(centre * np.sqrt((centre * centre - dy * dy) / (centre * centre)) + 0.5))
+        kernel[row, max(centre - dx, 0) : min(centre + dx + 1, size)] = True
+    return kernel
+
+
+def binarise_mask(mask) -> np.ndarray:
+    """A mask image as bool (H, W): uint8-like values > 128 (the official threshold), floats > 128/255.
+
+    mask: (H, W) or (H, W, C) (channel 0 is used, as the official script reads mask images).
+    """
+    mask = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
+    if mask.ndim == 3:
+        mask = mask[..., 0]
+    if mask.ndim != 2:
+        raise EvaluationError(f"mask: expected (H, W) or (H, W, C), got shape {mask.shape}")
+    if mask.dtype == bool:
+        return mask
+    if np.issubdtype(mask.dtype, np.integer):
+        return mask > 128
+    return mask > 128.0 / 255.0
+
+
+def dilate_masks(masks, size: int = MASK_DILATION) -> list[np.ndarray]:
+    """Binarised masks dilated with the ``size`` x ``size`` ellipse. masks: (N, H, W[, C]) or a list."""
+    kernel = ellipse_kernel(size)
+    return [scipy.ndimage.binary_dilation(binarise_mask(mask), structure=kernel) for mask in masks]
+
+
+def dtu_projections(cameras: Mapping, view_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """P_i = world_mat_i @ scale_mat_i for the views, and scale_mat of the first view.
+
+    cameras: an IDR/NeuS ``cameras.npz`` mapping (e.g. ``np.load(path)``). Returns (N, 3, 4), (4, 4).
+    """
+    projections = []
+    for view in view_ids:
+        for key in (f"world_mat_{view}", f"scale_mat_{view}"):
+            if key not in cameras:
+                raise EvaluationError(f"cameras: key {key} is missing")
+        world = np.asarray(cameras[f"world_mat_{view}"], dtype=np.float64)
+        scale = np.asarray(cameras[f"scale_mat_{view}"], dtype=np.float64)
+        projections.append((world @ scale)[:3, :4])
+    if not projections:
+        raise EvaluationError("dtu_projections: no view given")
+    return np.stack(projections), np.asarray(cameras[f"scale_mat_{view_ids[0]}"], dtype=np.float64)
+
+
+def _cameras_from_projections(projections) -> list[tuple[np.ndarray, np.ndarray]]:
+    cameras = []
+    for index, projection in enumerate(np.asarray(projections, dtype=np.float64)):
+        try:
+            cameras.append(decompose_projection(projection, name=f"projection {index}"))
+        except CameraError as error:
+            raise EvaluationError(str(error)) from error
+    return cameras
+
+
+def vertex_mask_counts(vertices, masks: Sequence[np.ndarray], cameras) -> np.ndarray:
+    """In how many views each vertex projects inside the (dilated) mask. vertices: (V, 3); masks: N
+    bool (H_i, W_i); cameras: N (K (3, 3), world_to_camera (4, 4)). Returns (V,) int64.
+
+    A vertex counts in a view when it lies in front of the camera and its pixel (floor of the projection,
+    pixel centres at +0.5) is inside the image and the mask.
+    """
+    vertices = _points_array(vertices, "vertices")
+    counts = np.zeros(len(vertices), dtype=np.int64)
+    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
+        height, width = mask.shape
+        pixels, depth = project_to_pixels(vertices, intrinsics, world_to_camera)
+        col, row = np.floor(pixels[:, 0]), np.floor(pixels[:, 1])
+        in_image = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        row_i = row.clip(0, height - 1).astype(np.int64)
+        col_i = col.clip(0, width - 1).astype(np.int64)
+        counts += in_image & mask[row_i, col_i]
+    return counts
+
+
+def ray_backend(backend: str = "auto") -> str:
+    """The ray backend to use: embree when asked for or (auto) installed, else our rasteriser.
+
+    Raises EvaluationError when embree is asked for but absent."""
+    if backend not in ("auto", "embree", "raster"):
+        raise EvaluationError(f"unknown ray backend {backend!r}; expected auto, embree or raster")
+    has_embree = bool(getattr(trimesh.ray, "has_embree", False))
+    if backend == "embree" and not has_embree:
+        raise EvaluationError("ray backend 'embree' requested but embreex is not installed")
+    if backend == "auto":
+        return "embree" if has_embree else "raster"
+    return backend
+
+
+def faces_hit_in_masks(
+    vertices, faces, masks: Sequence[np.ndarray], cameras, backend: str = "auto"
+) -> np.ndarray:
+    """Faces hit first by at least one ray through a mask pixel centre of any view.
+
+    vertices: (V, 3); faces: (F, 3); masks: N bool (H_i, W_i); cameras: N (K, world_to_camera).
+    Returns (F,) bool. Rays that hit nothing (-1) are ignored explicitly, not by position.
+    """
+    vertices, faces = _mesh_arrays(vertices, faces)
+    hit = np.zeros(len(faces), dtype=bool)
+    if len(faces) == 0:
+        return hit
+    backend = ray_backend(backend)
+    mesh = trimesh.Trimesh(vertices, faces, process=False) if backend == "embree" else None
+    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
+        height, width = mask.shape
+        if backend == "raster":
+            face_buffer, _ = rasterize_first_hit(vertices, faces, intrinsics, world_to_camera, height, width)
+            first = face_buffer[mask]
+        else:
+            origins, directions = image_rays(
+                torch.as_tensor(intrinsics, dtype=torch.float64),
+                torch.as_tensor(world_to_camera, dtype=torch.float64),
+                height,
+                width,
+            )
+            first = mesh.ray.intersects_first(origins.numpy()[mask], directions.numpy()[mask])
+        first = np.asarray(first, dtype=np.int64)
+        hit[first[first >= 0]] = True
+    return hit
+
+
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """Connected-component label of every face, faces being connected through shared edges. (F,) int."""
+    faces = np.asarray(faces, dtype=np.int64)
+    n_faces = len(faces)
+    if n_faces == 0:
+        return np.zeros(0, dtype=np.int64)
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edge_face = np.repeat(np.arange(n_faces), 3)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    edge_id = edge_id.reshape(-1)
+    order = np.argsort(edge_id, kind="stable")
+    sorted_ids, sorted_faces = edge_id[order], edge_face[order]
+    # Consecutive faces on the same edge are linked; a chain suffices for connectivity.
+    same = sorted_ids[1:] == sorted_ids[:-1]
+    a, b = sorted_faces[:-1][same], sorted_faces[1:][same]
+    graph = scipy.sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(n_faces, n_faces))
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return labels
+
+
+def large_component_faces(faces: np.ndarray, min_faces: int = MIN_COMPONENT_FACES) -> np.ndarray:
+    """(F,) bool: faces in edge-connected components with at least ``min_faces`` faces."""
+    labels = face_components(faces)
+    if len(labels) == 0:
+        return np.zeros(0, dtype=bool)
+    return np.bincount(labels)[labels] >= min_faces
+
+
+def compact_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop unreferenced vertices and renumber faces. Returns (V', 3), (F, 3)."""
+    used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
+    return vertices[used], inverse.reshape(-1, 3).astype(np.int64)
+
+
+@dataclass
+class CleanedMesh:
+    """Result of :func:`clean_dtu_mesh`.
+
+    vertices: (V, 3) in DTU millimetres (scale_mat applied); faces: (F, 3); face_index: (F,) index of every
+    kept face in the input mesh; raw_face_index: faces kept before the component filter (the official
+    ``final_mesh_raw``); stats: face counts after each stage.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_index: np.ndarray
+    raw_face_index: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def clean_dtu_mesh(
+    vertices,
+    faces,
+    masks,
+    projections,
+    scale_mat,
+    dilation: int = MASK_DILATION,
+    min_views: int = MIN_VIEWS,
+    min_component_faces: int = MIN_COMPONENT_FACES,
+    backend: str = "auto",
+) -> CleanedMesh:
+    """SparseNeuS' DTU mesh cleaning.
+
+    vertices: (V, 3) in the normalised frame; faces: (F, 3); masks: (N, H, W) or N arrays (each view's
+    own size; uint8 > 128, float > 128/255, or bool) of the training views; projections: (N, 3, 4) with
+    P_i = world_mat_i @ scale_mat_i; scale_mat: (4, 4) mapping the normalised frame to DTU millimetres.
+
+    1. vertex cull: a vertex survives when it projects inside the dilated mask in >= ``min_views`` views;
+       a face when all three vertices survive;
+    2. ray-hit cull: of those faces, keep the ones hit first by a ray through some dilated-mask pixel;
+    3. component filter: drop edge-connected components of fewer than ``min_component_faces`` faces;
+    4. map to millimetres with ``scale_mat``.
+    """
+    vertices, faces = _mesh_arrays(vertices, faces)
+    masks = list(masks)
+    projections = np.asarray(projections, dtype=np.float64)
+    if (
+        projections.ndim != 3
+        or projections.shape[1:] not in ((3, 4), (4, 4))
+        or len(projections) != len(masks)
+    ):
+        raise EvaluationError(
+            f"clean_dtu_mesh: {len(masks)} masks need as many (3, 4) projections, got {projections.shape}"
+        )
+    scale_mat = np.asarray(scale_mat, dtype=np.float64)
+    if scale_mat.shape != (4, 4):
+        raise EvaluationError(f"clean_dtu_mesh: scale_mat must be (4, 4), got {scale_mat.shape}")
+    dilated = dilate_masks(masks, dilation)
+    cameras = _cameras_from_projections(projections)
+
+    vertex_kept = vertex_mask_counts(vertices, dilated, cameras) >= min_views
+    after_vertex_cull = np.nonzero(vertex_kept[faces].all(axis=1))[0]
+    # The ray cull sees only the surviving faces, as in the official two-step script.
+    hit = faces_hit_in_masks(vertices, faces[after_vertex_cull], dilated, cameras, backend)
+    raw_face_index = after_vertex_cull[hit]
+    large = large_component_faces(faces[raw_face_index], min_component_faces)
+    face_index = raw_face_index[large]
+
+    if len(face_index):
+        kept_vertices, kept_faces = compact_mesh(vertices, faces[face_index])
+    else:
+        kept_vertices, kept_faces = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    millimetres = kept_vertices @ scale_mat[:3, :3].T + scale_mat[:3, 3]
+    stats = {
+        "faces_in": len(faces),
+        "faces_after_vertex_cull": len(after_vertex_cull),
+        "faces_after_ray_cull": len(raw_face_index),
+        "faces_out": len(face_index),
+    }
+    return CleanedMesh(millimetres, kept_faces, face_index, raw_face_index, stats)
+
+
+# --- Chamfer evaluation -------------------------------------------------------------------------------
+
+
+def sample_mesh_dtu(
+    vertices, faces, density: float = SAMPLE_DENSITY_MM, chunk: int = 4_000_000
+) -> np.ndarray:
+    """DTUeval-python's deterministic triangle sampling, plus the mesh vertices.
+
+    Each triangle (a, b, c) with edges v1 = b - a, v2 = c - a gets the grid a + s v1 + t v2 with
+    s = (i + 0.5) / n1, t = (j + 0.5) / n2, s + t < 1, where n_k = floor(l_k / thr) and
+    thr = density * sqrt(l1 l2 / |v1 x v2|). Only vertices that some face uses are added (the official
+    script adds all; they differ only for meshes with unreferenced vertices).
+    vertices: (V, 3); faces: (F, 3). Returns (V' + S, 3), the vertices first.
+    """
+    vertices, faces = _mesh_arrays(vertices, faces)
+    if len(faces):
+        vertices, faces = compact_mesh(vertices, faces)
+    corners = vertices[faces]
+    v1, v2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    l1, l2 = np.linalg.norm(v1, axis=1), np.linalg.norm(v2, axis=1)
+    area2 = np.linalg.norm(np.cross(v1, v2), axis=1)
+    valid = area2 > 0
+    thr = np.zeros_like(l1)
+    thr[valid] = density * np.sqrt(l1[valid] * l2[valid] / area2[valid])
+    n1 = np.zeros(len(faces), dtype=np.int64)
+    n2 = np.zeros(len(faces), dtype=np.int64)
+    n1[valid] = np.floor(l1[valid] / thr[valid])
+    n2[valid] = np.floor(l2[valid] / thr[valid])
+    # A triangle with n1 or n2 = 0 gets no grid point (the official max(n, 1e-7) pushes them out).
+    counts = np.where((n1 > 0) & (n2 > 0), (n1 + 1) * (n2 + 1), 0)
+    active = np.nonzero(counts)[0]
+    samples = [vertices]
+    cumulative = np.cumsum(counts[active])
+    start = 0
+    while start < len(active):
+        offset = cumulative[start - 1] if start > 0 else 0
+        stop = max(int(np.searchsorted(cumulative, offset + chunk, side="right")), start + 1)
+        tri = active[start:stop]
+        start = stop
+        per = counts[tri]
+        tri_of = np.repeat(tri, per)
+        local = np.arange(per.sum()) - np.repeat(np.cumsum(per) - per, per)
+        i, j = local // (n2[tri_of] + 1), local % (n2[tri_of] + 1)
+        s = (i + 0.5) / n1[tri_of]
+        t = (j + 0.5) / n2[tri_of]
+        inside = s + t < 1
+        tri_of, s, t = tri_of[inside], s[inside], t[inside]
+        samples.append(corners[tri_of, 0] + s[:, None] * v1[tri_of] + t[:, None] * v2[tri_of])
+    return np.concatenate(samples, axis=0)
+
+
+def radius_downsample(points, radius: float = DOWNSAMPLE_DENSITY_MM, seed: int | None = 0) -> np.ndarray:
+    """DTUeval-python's downsampling: shuffle, then greedily keep a point unless an earlier kept point
+    lies within ``radius`` (every dropped point is within ``radius`` of a kept one).
+
+    The greedy pass is run in vectorised rounds: a point is decided once all its earlier neighbours are.
+    points: (N, 3). Returns the kept points (K, 3) in shuffled order. seed None: a fresh random order.
+    """
+    points = _points_array(points, "points")
+    order = np.random.default_rng(seed).permutation(len(points))
+    points = points[order]
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")  # (E, 2), earlier index first
+    earlier, later = pairs[:, 0], pairs[:, 1]
+    undecided, kept, removed = 0, 1, 2
+    state = np.zeros(len(points), dtype=np.int8)
+    while True:
+        if len(earlier):
+            state[later[(state[earlier] == kept) & (state[later] == undecided)]] = removed
+        blocked = np.zeros(len(points), dtype=bool)
+        blocked[later[state[earlier] == undecided]] = True
+        newly_kept = (state == undecided) & ~blocked
+        state[newly_kept] = kept
+        if not (state == undecided).any():
+            break
+        # Pairs whose later point is decided can no longer change anything.
+        active = state[later] == undecided
+        earlier, later = earlier[active], later[active]
+    return points[state == kept]
+
+
+DTU_EVAL_LAYOUTS = (
+    ("Points/stl", "ObsMask"),
+    ("MVS Data/Points/stl", "MVS Data/ObsMask"),
+    (".", "."),
+)
+
+
+def find_dtu_eval_files(eval_dir, scan_id: int) -> dict[str, Path]:
+    """Paths of ``stl{scan:03d}_total.ply``, ``ObsMask{scan}_10.mat`` and ``Plane{scan}.mat`` under
+    ``eval_dir``, in the official layout (``Points/stl/`` + ``ObsMask/``), inside ``MVS Data/``, or flat.
+    Raises EvaluationError naming each missing file and where it was looked for."""
+    root = Path(eval_dir).expanduser()
+    if not root.is_dir():
+        raise EvaluationError(f"DTU evaluation folder {root} does not exist")
+    wanted = {
+        "stl": (f"stl{scan_id:03d}_total.ply", 0),
+        "obs_mask": (f"ObsMask{scan_id}_10.mat", 1),
+        "plane": (f"Plane{scan_id}.mat", 1),
+    }
+    found, missing = {}, []
+    for key, (name, column) in wanted.items():
+        tried = [root / layout[column] / name for layout in DTU_EVAL_LAYOUTS]
+        path = next((candidate for candidate in tried if candidate.is_file()), None)
+        if path is None:
+            missing.append(f"{name} (looked for {', '.join(str(candidate) for candidate in tried)})")
+        else:
+            found[key] = path
+    if missing:
+        raise EvaluationError(f"DTU evaluation files missing for scan {scan_id}: " + "; ".join(missing))
+    return found
+
+
+def _load_mat(path: Path, keys: Sequence[str]) -> dict:
+    try:
+        content = scipy.io.loadmat(str(path))
+    except (NotImplementedError, ValueError, OSError, TypeError) as error:
+        raise EvaluationError(f"{path}: cannot be read as a MATLAB file ({error})") from error
+    for key in keys:
+        if key not in content:
+            raise EvaluationError(f"{path}: key {key!r} is missing")
+    return content
+
+
+def load_observation_mask(path) -> tuple[np.ndarray, np.ndarray, float]:
+    """``ObsMask{scan}_10.mat``: the boolean voxel grid (X, Y, Z), its bounding box BB (2, 3) and voxel
+    size Res (mm)."""
+    path = Path(path)
+    content = _load_mat(path, ("ObsMask", "BB", "Res"))
+    obs_mask = np.asarray(content["ObsMask"]).astype(bool)
+    bounding_box = np.asarray(content["BB"], dtype=np.float64).reshape(2, 3)
+    resolution = float(np.asarray(content["Res"], dtype=np.float64).reshape(-1)[0])
+    if obs_mask.ndim != 3 or resolution <= 0:
+        raise EvaluationError(f"{path}: ObsMask must be 3-D and Res positive")
+    return obs_mask, bounding_box, resolution
+
+
+def load_ground_plane(path) -> np.ndarray:
+    """``Plane{scan}.mat``: the plane P (4,); points x with P . (x, 1) > 0 are above it."""
+    path = Path(path)
+    plane = np.asarray(_load_mat(path, ("P",))["P"], dtype=np.float64).reshape(-1)
+    if plane.shape != (4,):
+        raise EvaluationError(f"{path}: P must hold 4 numbers, found {plane.size}")
+    return plane
+
+
+def load_points(path) -> np.ndarray:
+    """Vertices of a PLY (or any trimesh-readable) point cloud or mesh, (N, 3) float64."""
+    path = Path(path)
+    try:
+        loaded = trimesh.load(str(path), process=False)
+    except (ValueError, OSError, KeyError, IndexError) as error:
+        raise EvaluationError(f"{path}: cannot be read as a point cloud ({error})") from error
+    if isinstance(loaded, trimesh.Scene):
+        loaded = loaded.dump(concatenate=True)
+    vertices = getattr(loaded, "vertices", None)
+    if vertices is None or len(vertices) == 0:
+        raise EvaluationError(f"{path}: holds no points")
+    return np.asarray(vertices, dtype=np.float64)
+
+
+def dtu_scores(
+    data_points,
+    stl_points,
+    obs_mask: np.ndarray,
+    bounding_box: np.ndarray,
+    resolution: float,
+    plane: np.ndarray,
+    patch_size: float = PATCH_SIZE_MM,
+    max_dist: float = MAX_DIST_MM,
+    thresholds=THRESHOLDS_MM,
+) -> dict[str, float]:
+    """Accuracy, completeness, overall and P/R/F of DTUeval-python from already-downsampled points.
+
+    data_points: (N, 3) prediction in mm; stl_points: (M, 3) ground truth; obs_mask (X, Y, Z) with
+    bounding_box (2, 3) and voxel size ``resolution``; plane: (4,).
+    - data_in: points within [BB_min - patch, BB_max + 2 patch) per axis;
+    - data_in_obs: those whose voxel round((p - BB_min) / Res) lies in the grid and is observed;
+    - accuracy: data_in_obs -> stl; completeness: stl above the plane -> data_in; means over < max_dist.
+    """
+    data_points = _points_array(data_points, "data_points")
+    stl_points = _points_array(stl_points, "stl_points")
+    low, high = bounding_box[0], bounding_box[1]
+    inbound = np.all((data_points >= low - patch_size) & (data_points < high + 2 * patch_size), axis=1)
+    data_in = data_points[inbound]
+    voxel = np.around((data_in - low) / resolution).astype(np.int64)
+    in_grid = np.all((voxel >= 0) & (voxel < np.array(obs_mask.shape)), axis=1)
+    observed = np.zeros(len(data_in), dtype=bool)
+    grid_voxels = voxel[in_grid]
+    observed[in_grid] = obs_mask[grid_voxels[:, 0], grid_voxels[:, 1], grid_voxels[:, 2]]
+    data_in_obs = data_in[observed]
+
+    stl_above = stl_points[stl_points @ plane[:3] + plane[3] > 0]
+    if len(stl_above) == 0:
+        raise EvaluationError("DTU ground truth: no STL point lies above the ground plane")
+    pred_to_gt = nearest_distances(data_in_obs, stl_points) if len(data_in_obs) else np.zeros(0)
+    gt_to_pred = nearest_distances(stl_above, data_in) if len(data_in) else np.full(len(stl_above), np.inf)
+    scores = distance_scores(pred_to_gt, gt_to_pred, max_dist, thresholds)
+    scores.update(
+        n_points=len(data_points),
+        n_points_in_bounds=len(data_in),
+        n_points_observed=len(data_in_obs),
+        n_gt_above_plane=len(stl_above),
+    )
+    return scores
+
+
+def _prediction_points(prediction, density: float) -> np.ndarray:
+    if isinstance(prediction, (str, os.PathLike)):
+        path = Path(prediction)
+        try:
+            loaded = trimesh.load(str(path), process=False)
+        except (ValueError, OSError, KeyError, IndexError) as error:
+            raise EvaluationError(f"{path}: cannot be read as a mesh ({error})") from error
+        if isinstance(loaded, trimesh.Scene):
+            loaded = loaded.dump(concatenate=True)
+        prediction = loaded
+    if isinstance(prediction, trimesh.Trimesh):
+        return sample_mesh_dtu(prediction.vertices, prediction.faces, density)
+    if isinstance(prediction, trimesh.PointCloud):
+        return _points_array(prediction.vertices, "prediction")
+    if isinstance(prediction, tuple) and len(prediction) == 2:
+        return sample_mesh_dtu(prediction[0], prediction[1], density)
+    return _points_array(prediction, "prediction")
+
+
+def evaluate_dtu(
+    prediction,
+    scan_id: int,
+    eval_dir,
+    sample_density: float = SAMPLE_DENSITY_MM,
+    downsample_density: float = DOWNSAMPLE_DENSITY_MM,
+    patch_size: float = PATCH_SIZE_MM,
+    max_dist: float = MAX_DIST_MM,
+    thresholds=THRESHOLDS_MM,
+    seed: int | None = 0,
+) -> dict[str, float]:
+    """DTU Chamfer of a cleaned mesh (or point cloud) in DTU millimetres.
+
+    prediction: a trimesh.Trimesh, a (vertices (V, 3), faces (F, 3)) tuple, points (N, 3) (used as they
+    are, without triangle sampling), or a path to a mesh/point-cloud file. eval_dir: see
+    :func:`find_dtu_eval_files`. Returns accuracy, completeness, overall (mm), precision_t, recall_t,
+    fscore_t for t in ``thresholds``, and point counts. Empty selections give NaN, not a number.
+    """
+    files = find_dtu_eval_files(eval_dir, scan_id)
+    points = _prediction_points(prediction, sample_density)
+    data_down = radius_downsample(points, downsample_density, seed)
+    obs_mask, bounding_box, resolution = load_observation_mask(files["obs_mask"])
+    plane = load_ground_plane(files["plane"])
+    stl = load_points(files["stl"])
+    return dtu_scores(
+        data_down, stl, obs_mask, bounding_box, resolution, plane, patch_size, max_dist, thresholds
+    )
