@@ -1,0 +1,206 @@
+"""The forward model: rays -> samples -> fields -> opacity -> composited pixels.
+
+Fields are plain callables, so this module knows nothing of networks, datasets or Lightning:
+
+- ``sdf_fn(points (P, 3)) -> (sdf (P,), gradient (P, 3), feature (P, F))``
+- ``color_fn(feature (P, F), directions (P, 3), normals (P, 3)) -> {"rgb": (P, 3), ...}``; any extra
+  per-sample entries are passed through ("specular_logit" as ``sample_specular``, others as
+  ``sample_<key>``)
+- ``background_fn(points (P, 3), directions (P, 3)) -> (density (P,), rgb (P, 3))``
+
+Compositing follows method.md section 1.4: C_bg = sum w_bg c_bg + bg_color (1 - O_bg) and
+C = C_fg + C_bg (1 - O_fg).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from sparsecraft.render.composite import (
+    accumulate_along_rays,
+    composite_depth,
+    composite_normals,
+    transmittance_weights,
+)
+from sparsecraft.render.marching import march_background, march_rays, ray_aabb_intersect
+from sparsecraft.render.occupancy import OccupancyGrid
+from sparsecraft.render.opacity import density_alpha, get_opacity_model
+from sparsecraft.render.rays import RayBundle
+
+SdfFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+ColorFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
+BackgroundFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+# Per-ray outputs that render_rays_chunked concatenates; everything per-sample is dropped there.
+PER_RAY_KEYS = ("rgb", "opacity", "depth", "normal", "rgb_foreground", "rgb_background", "opacity_background")
+COUNT_KEYS = ("num_samples", "num_samples_foreground", "num_samples_background")
+SAMPLE_KEY_NAMES = {"specular_logit": "sample_specular"}
+
+
+def render_rays(
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    sdf_fn: SdfFn,
+    color_fn: ColorFn,
+    inv_s: torch.Tensor | float,
+    *,
+    radius: float,
+    step_size: float,
+    occupancy_grid: OccupancyGrid | None = None,
+    opacity_model: str = "neus",
+    cos_anneal_ratio: float = 1.0,
+    stratified: bool = False,
+    background_fn: BackgroundFn | None = None,
+    background_samples: int = 64,
+    background_far: float = 10.0,
+    background_near: float = 0.1,
+    background_color: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    max_samples_per_ray: int | None = None,
+) -> dict[str, Any]:
+    """Render R rays through the SDF foreground in [-radius, radius]^3 and an optional background.
+
+    origins, directions: (R, 3), directions of unit length; inv_s: scalar sharpness; background_color:
+    (3,) fill behind everything (default black). The background model starts at the cube exit, or at
+    ``background_near`` for rays that miss the cube, and ends at ``background_far``.
+
+    Returns per ray: rgb (R, 3), opacity (R,) of the foreground, depth (R,) = sum w t_mid, normal (R, 3)
+    (re-normalised), rgb_foreground (R, 3) = sum w c, rgb_background (R, 3) = C_bg,
+    opacity_background (R,); counts (int): num_samples (foreground + background, for the adaptive ray
+    count), num_samples_foreground, num_samples_background; per foreground sample (S = the foreground
+    count): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf (S,),
+    sample_weights (S,), sample_alpha (S,), plus the extra colour outputs.
+    """
+    n_rays = origins.shape[0]
+    device, dtype = origins.device, origins.dtype
+    alpha_fn = get_opacity_model(opacity_model)  # fail on a bad name before any work
+    bundle = RayBundle(origins, directions)
+    t_near, t_far, hit = ray_aabb_intersect(origins, directions, radius)
+    samples = march_rays(
+        origins,
+        directions,
+        t_near,
+        t_far,
+        step_size,
+        occupancy_grid=occupancy_grid,
+        stratified=stratified,
+        generator=generator,
+        max_samples_per_ray=max_samples_per_ray,
+    )
+    n_fg = len(samples)
+    out: dict[str, Any] = {"ray_indices": samples.ray_indices}
+    if n_fg > 0:
+        sample_directions = samples.directions(bundle)
+        sdf, gradients, features = sdf_fn(samples.positions(bundle))
+        sdf = sdf.reshape(-1)
+        normals = F.normalize(gradients, dim=-1, eps=1e-12)
+        cos = (sample_directions * normals).sum(dim=-1)
+        alpha = alpha_fn(sdf, cos, samples.deltas, inv_s, cos_anneal_ratio)
+        weights, _ = transmittance_weights(alpha, samples.ray_indices, n_rays)
+        colours = color_fn(features, sample_directions, normals)
+        rgb_foreground = accumulate_along_rays(weights, colours["rgb"], samples.ray_indices, n_rays)
+        opacity = accumulate_along_rays(weights, None, samples.ray_indices, n_rays)[:, 0]
+        depth = composite_depth(weights, samples.midpoints, samples.ray_indices, n_rays)
+        normal = composite_normals(weights, normals, samples.ray_indices, n_rays)
+        for key, value in colours.items():
+            if key != "rgb":
+                out[SAMPLE_KEY_NAMES.get(key, f"sample_{key}")] = value
+    else:
+        # No sample anywhere (all rays missed or the grid is empty): the fields are not called.
+        sdf = gradients = alpha = weights = None
+        rgb_foreground = torch.zeros((n_rays, 3), device=device, dtype=dtype)
+        opacity = torch.zeros(n_rays, device=device, dtype=dtype)
+        depth = torch.zeros(n_rays, device=device, dtype=dtype)
+        normal = torch.zeros((n_rays, 3), device=device, dtype=dtype)
+    out["sample_gradients"] = gradients if gradients is not None else origins.new_zeros((0, 3))
+    out["sample_sdf"] = sdf if sdf is not None else origins.new_zeros(0)
+    out["sample_weights"] = weights if weights is not None else origins.new_zeros(0)
+    out["sample_alpha"] = alpha if alpha is not None else origins.new_zeros(0)
+
+    fill = (
+        torch.zeros(3, device=device, dtype=dtype)
+        if background_color is None
+        else background_color.to(device=device, dtype=dtype)
+    )
+    n_bg = 0
+    if background_fn is not None and n_rays > 0:
+        t_start = torch.where(hit, t_far, torch.full_like(t_far, background_near))
+        bg_samples = march_background(
+            origins, directions, t_start, background_far, background_samples, stratified, generator
+        )
+        n_bg = len(bg_samples)
+        density, bg_rgb = background_fn(bg_samples.positions(bundle), bg_samples.directions(bundle))
+        bg_alpha = density_alpha(density.reshape(-1), bg_samples.deltas)
+        bg_weights, _ = transmittance_weights(bg_alpha, bg_samples.ray_indices, n_rays)
+        opacity_background = accumulate_along_rays(bg_weights, None, bg_samples.ray_indices, n_rays)[:, 0]
+        rgb_background = accumulate_along_rays(bg_weights, bg_rgb, bg_samples.ray_indices, n_rays)
+        rgb_background = rgb_background + fill * (1.0 - opacity_background[:, None])
+    else:
+        opacity_background = torch.zeros(n_rays, device=device, dtype=dtype)
+        rgb_background = fill.expand(n_rays, 3)
+
+    out.update(
+        rgb=rgb_foreground + rgb_background * (1.0 - opacity[:, None]),
+        opacity=opacity,
+        depth=depth,
+        normal=normal,
+        rgb_foreground=rgb_foreground,
+        rgb_background=rgb_background,
+        opacity_background=opacity_background,
+        num_samples=n_fg + n_bg,
+        num_samples_foreground=n_fg,
+        num_samples_background=n_bg,
+    )
+    return out
+
+
+@torch.no_grad()
+def render_rays_chunked(
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    sdf_fn: SdfFn,
+    color_fn: ColorFn,
+    inv_s: torch.Tensor | float,
+    *,
+    chunk: int = 2048,
+    **render_kwargs: Any,
+) -> dict[str, Any]:
+    """``render_rays`` over chunks of ``chunk`` rays without autograd, for evaluation.
+
+    Returns the per-ray outputs concatenated (PER_RAY_KEYS) and the sample counts summed; per-sample
+    tensors are dropped. An ``sdf_fn`` that differentiates with autograd must re-enable grad itself.
+    """
+    if chunk < 1:
+        raise ValueError(f"ray chunk must be >= 1, got {chunk}")
+    parts: dict[str, list[torch.Tensor]] = {key: [] for key in PER_RAY_KEYS}
+    counts = dict.fromkeys(COUNT_KEYS, 0)
+    for begin in range(0, origins.shape[0], chunk):
+        result = render_rays(
+            origins[begin : begin + chunk],
+            directions[begin : begin + chunk],
+            sdf_fn,
+            color_fn,
+            inv_s,
+            **render_kwargs,
+        )
+        for key in PER_RAY_KEYS:
+            parts[key].append(result[key])
+        for key in COUNT_KEYS:
+            counts[key] += result[key]
+    if origins.shape[0] == 0:
+        empty = render_rays(origins, directions, sdf_fn, color_fn, inv_s, **render_kwargs)
+        return {**{key: empty[key] for key in PER_RAY_KEYS}, **counts}
+    return {**{key: torch.cat(parts[key]) for key in PER_RAY_KEYS}, **counts}
+
+
+def next_train_ray_count(n_rays: int, n_samples: int, target_samples: int, max_rays: int) -> int:
+    """Adaptive rays per batch (method.md section 2), at least 1.
+
+    n_new = int(n * target / max(samples, 1)); n <- min(int(0.9 n + 0.1 n_new), max_rays).
+    """
+    n_new = int(n_rays * target_samples / max(n_samples, 1))
+    return max(1, min(int(0.9 * n_rays + 0.1 * n_new), max_rays))
