@@ -48,7 +48,7 @@ def look_at(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> torch.
     target = torch.as_tensor(target, dtype=torch.float64).expand_as(eye)
     up = torch.as_tensor(up, dtype=torch.float64).expand_as(eye)
     forward = torch.nn.functional.normalize(target - eye, dim=-1)
-    right = torch.nn.functional.normalize(torch.cross(forward, -up, dim=-1), dim=-1)
+    right = torch.nn.functional.normalize(torch.cross(forward, up, dim=-1), dim=-1)
     down = torch.cross(forward, right, dim=-1)
     rotation = torch.stack([right, down, forward], dim=1)  # rows are camera axes in world coords
     world_to_camera = torch.eye(4, dtype=torch.float64).repeat(eye.shape[0], 1, 1)
