@@ -1,0 +1,153 @@
+"""Optional tiny-cuda-nn hash grid behind the same interface as :class:`HashGrid`, and the backend factory.
+
+``tinycudann`` is imported lazily, only when a tcnn grid is built, so the package imports and runs on
+machines without it. The tcnn grid lives on CUDA (tcnn allocates its parameters there); the torch grid
+runs anywhere and indexes identically: ``HashGrid.flat_params()`` gives its table in tcnn's flat layout
+and ``HashGrid.load_flat_params()`` takes one back, so tables move between the backends.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import torch
+from torch import nn
+
+from sparsecraft.errors import ConfigError
+from sparsecraft.fields.hash_grid import (
+    HashGrid,
+    grid_resolution,
+    level_table_sizes,
+    per_level_scale_from_resolutions,
+    tcnn_level_scales,
+)
+
+BACKENDS = ("auto", "torch", "tcnn")
+
+
+def import_tcnn():
+    """The ``tinycudann`` module, or None when it is not installed or cannot load its CUDA library."""
+    try:
+        return importlib.import_module("tinycudann")
+    except (ImportError, OSError, RuntimeError):
+        return None
+
+
+def tcnn_available() -> bool:
+    return import_tcnn() is not None
+
+
+class TcnnHashGrid(nn.Module):
+    """tiny-cuda-nn ``HashGrid`` encoding with the progressive level mask of :class:`HashGrid`.
+
+    forward(x: (P, 3) in [0, 1]^3, on CUDA) -> (P, n_levels * n_features_per_level), float32.
+
+    Masked levels are computed by tcnn and multiplied by 0 (tcnn cannot skip levels).
+    ``dtype`` is tcnn's parameter precision (None: tcnn's default, half on most GPUs).
+    """
+
+    def __init__(
+        self,
+        n_levels: int = 32,
+        n_features_per_level: int = 2,
+        log2_hashmap_size: int = 19,
+        base_resolution: int = 4,
+        finest_resolution: int = 2048,
+        active_levels: int | None = None,
+        dtype: torch.dtype | None = None,
+        seed: int = 1337,
+    ) -> None:
+        super().__init__()
+        tcnn = import_tcnn()
+        if tcnn is None:
+            raise ConfigError("hash grid backend 'tcnn': the tinycudann package is not importable")
+        self.n_levels = int(n_levels)
+        self.n_features_per_level = int(n_features_per_level)
+        self.log2_hashmap_size = int(log2_hashmap_size)
+        self.base_resolution = int(base_resolution)
+        self.finest_resolution = int(finest_resolution)
+        self.per_level_scale = per_level_scale_from_resolutions(base_resolution, finest_resolution, n_levels)
+        self.output_dim = self.n_levels * self.n_features_per_level
+        scales = tcnn_level_scales(self.n_levels, self.base_resolution, self.per_level_scale)
+        self.level_resolutions = [grid_resolution(scale) for scale in scales]
+        self.level_table_sizes = level_table_sizes(self.level_resolutions, self.log2_hashmap_size)
+        config = {
+            "otype": "HashGrid",
+            "n_levels": self.n_levels,
+            "n_features_per_level": self.n_features_per_level,
+            "log2_hashmap_size": self.log2_hashmap_size,
+            "base_resolution": self.base_resolution,
+            "per_level_scale": self.per_level_scale,
+            "interpolation": "Linear",
+        }
+        kwargs = {"seed": seed} if dtype is None else {"seed": seed, "dtype": dtype}
+        self.encoding = tcnn.Encoding(3, config, **kwargs)
+        self.register_buffer("level_ids", torch.arange(self.n_levels), persistent=False)
+        self.register_buffer("active_levels", torch.tensor(self.n_levels, dtype=torch.int64))
+        self._n_active = self.n_levels
+        self.register_load_state_dict_post_hook(_refresh_active_level_count)
+        self.set_active_levels(self.n_levels if active_levels is None else active_levels)
+
+    @property
+    def n_active_levels(self) -> int:
+        return self._n_active
+
+    def set_active_levels(self, n: int) -> None:
+        n = int(n)
+        if not 0 <= n <= self.n_levels:
+            raise ConfigError(f"hash grid: active levels must be in [0, {self.n_levels}], got {n}")
+        self._n_active = n
+        self.active_levels.fill_(n)
+
+    def level_mask(self) -> torch.Tensor:
+        """(L * F,) 0/1 mask of active output channels, level-major."""
+        active = (self.level_ids < self.active_levels).to(torch.float32)
+        return active.repeat_interleave(self.n_features_per_level)
+
+    def flat_params(self) -> torch.Tensor:
+        """tcnn's flat parameter vector (entry-major, features innermost), the Parameter itself."""
+        return self.encoding.params
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (P, 3) in [0, 1]^3 -> (P, L * F) float32."""
+        encoded = self.encoding(x.contiguous()).float()
+        return encoded * self.level_mask()
+
+
+def _refresh_active_level_count(module: nn.Module, incompatible_keys: object) -> None:
+    del incompatible_keys
+    module._n_active = int(module.active_levels)
+
+
+def make_hash_grid(
+    backend: str = "auto",
+    device: torch.device | str | None = None,
+    *,
+    n_levels: int = 32,
+    n_features_per_level: int = 2,
+    log2_hashmap_size: int = 19,
+    base_resolution: int = 4,
+    finest_resolution: int = 2048,
+    active_levels: int | None = None,
+) -> HashGrid | TcnnHashGrid:
+    """Build a hash grid encoding with the given tcnn-style configuration.
+
+    backend: 'torch' (pure torch, any device), 'tcnn' (tiny-cuda-nn, CUDA only, error when unavailable) or
+    'auto' (tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else torch). ``device`` is
+    only a hint for 'auto'; the caller still moves the module where it belongs.
+    """
+    key = str(backend).lower()
+    if key not in BACKENDS:
+        raise ConfigError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
+    if key == "auto":
+        on_cuda = device is not None and torch.device(device).type == "cuda"
+        key = "tcnn" if on_cuda and tcnn_available() else "torch"
+    grid_type = TcnnHashGrid if key == "tcnn" else HashGrid
+    return grid_type(
+        n_levels=n_levels,
+        n_features_per_level=n_features_per_level,
+        log2_hashmap_size=log2_hashmap_size,
+        base_resolution=base_resolution,
+        finest_resolution=finest_resolution,
+        active_levels=active_levels,
+    )
