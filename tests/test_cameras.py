@@ -30,7 +30,9 @@ def test_look_at_keeps_up_up_and_right_right():
 
 
 def test_decompose_projection_round_trip_and_rays_hit_projected_points():
-    w2c = look_at(torch.tensor([[1.0, -2.5, 1.2]]), torch.tensor([0.1, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0]))[0]
+    w2c = look_at(
+        torch.tensor([[1.0, -2.5, 1.2]]), torch.tensor([0.1, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
+    )[0]
     K = intrinsics_matrix(310.0, 305.0, 201.0, 148.0)
     P = (K @ w2c[:3]).numpy() * 3.7  # projections are defined up to scale
     K2, w2c2 = decompose_projection(P)

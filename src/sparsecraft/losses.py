@@ -31,7 +31,9 @@ def specular_regulariser(specular_logits: torch.Tensor) -> torch.Tensor:
     return specular_logits.abs().mean()
 
 
-def taylor_q_scalar(sdf_q: torch.Tensor, grad_q: torch.Tensor, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+def taylor_q_scalar(
+    sdf_q: torch.Tensor, grad_q: torch.Tensor, q: torch.Tensor, p: torch.Tensor
+) -> torch.Tensor:
     """Paper's L_tay(q) = |f(q) + grad f(q)^T (p - q)|: the first-order expansion around q must vanish at p.
 
     sdf_q: (P,); grad_q: (P, 3); q, p: (P, 3). Returns a scalar.
@@ -63,7 +65,9 @@ def taylor_p_scalar(
     return residual.abs().mean()
 
 
-def taylor_p_projection(sdf_q: torch.Tensor, normal_p: torch.Tensor, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+def taylor_p_projection(
+    sdf_q: torch.Tensor, normal_p: torch.Tensor, q: torch.Tensor, p: torch.Tensor
+) -> torch.Tensor:
     """Official code's form: q moved by f(q) against the MVS normal must land on p (|grad f(p)| ~ 1 by
     the eikonal term, so it is dropped).
 

@@ -67,7 +67,9 @@ class ProgressiveLevels:
         return int(min(self.start_level + grown, self.n_levels))
 
 
-def progressive_fd_eps(active_levels: int, base_resolution: float, per_level_scale: float, radius: float) -> float:
+def progressive_fd_eps(
+    active_levels: int, base_resolution: float, per_level_scale: float, radius: float
+) -> float:
     """Finite-difference step: one cell of the finest active level, 2R / (base * s^(L-1)) (method.md s3)."""
     return 2.0 * radius / (base_resolution * per_level_scale ** (active_levels - 1))
 

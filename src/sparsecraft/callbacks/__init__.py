@@ -1,1 +1,16 @@
-"""callbacks"""
+"""Lightning callbacks: they orchestrate schedules, occupancy updates, exports and images."""
+
+from sparsecraft.callbacks.checkpoint_io import AtomicCheckpointIO
+from sparsecraft.callbacks.mesh_export import MeshExport
+from sparsecraft.callbacks.occupancy import OccupancyUpdate
+from sparsecraft.callbacks.progressive import ProgressiveSchedule
+from sparsecraft.callbacks.visuals import TestRenders, ValidationImages
+
+__all__ = [
+    "AtomicCheckpointIO",
+    "MeshExport",
+    "OccupancyUpdate",
+    "ProgressiveSchedule",
+    "TestRenders",
+    "ValidationImages",
+]

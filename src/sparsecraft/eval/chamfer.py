@@ -345,3 +345,38 @@ def visible_surface_points(
         seen += in_image & not_occluded
     keep = seen >= min_views
     return (points[keep], point_faces[keep]) if return_face_index else points[keep]
+
+
+def synthetic_mesh_scores(
+    pred_vertices,
+    pred_faces,
+    gt_vertices,
+    gt_faces,
+    intrinsics,
+    scene_to_camera,
+    height: int,
+    width: int,
+    n_points: int = 100_000,
+    max_dist: float | None = 0.1,
+    thresholds=(0.01, 0.02),
+) -> dict[str, float]:
+    """Chamfer scores of a reconstructed mesh against an exact GT mesh, both in the scene frame, the
+    analogue of the DTU protocol for scenes with exact ground truth:
+
+    - the prediction is reduced to the surface the training views see (like DTU's ray-hit cull), and its
+      accuracy is measured against the whole GT surface;
+    - completeness is measured from the GT surface the training views see (like DTU's observation
+      mask) to the whole prediction;
+    - means skip distances >= ``max_dist`` (DTU's 20 mm cap; 0.1 of the unit sphere by default), and
+      precision / recall / F-score are given at ``thresholds`` (scene units, i.e. fractions of the radius).
+
+    intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4) of the training views.
+    """
+    camera_args = (intrinsics, scene_to_camera, height, width)
+    pred_seen = visible_surface_points(pred_vertices, pred_faces, *camera_args, n_points=n_points, seed=1)
+    pred_all = sample_mesh_surface(pred_vertices, pred_faces, n=n_points, seed=2)
+    gt_seen = visible_surface_points(gt_vertices, gt_faces, *camera_args, n_points=n_points, seed=3)
+    gt_all = sample_mesh_surface(gt_vertices, gt_faces, n=n_points, seed=4)
+    return distance_scores(
+        nearest_distances(pred_seen, gt_all), nearest_distances(gt_seen, pred_all), max_dist, thresholds
+    )

@@ -162,7 +162,11 @@ def decompose_projection(projection: np.ndarray, name: str = "projection") -> tu
 def similarity_matrix(scale: float, rotation=None, translation=None) -> torch.Tensor:
     """A (4, 4) similarity x -> scale * R x + t (float64)."""
     transform = torch.eye(4, dtype=torch.float64)
-    rot = torch.eye(3, dtype=torch.float64) if rotation is None else torch.as_tensor(rotation, dtype=torch.float64)
+    rot = (
+        torch.eye(3, dtype=torch.float64)
+        if rotation is None
+        else torch.as_tensor(rotation, dtype=torch.float64)
+    )
     transform[:3, :3] = scale * rot
     if translation is not None:
         transform[:3, 3] = torch.as_tensor(translation, dtype=torch.float64)

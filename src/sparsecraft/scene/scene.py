@@ -32,7 +32,9 @@ class GroundTruth:
     sdf: object | None = None
 
     def select(self, indices: torch.Tensor) -> GroundTruth:
-        return replace(self, depth=self.depth[indices], normals=self.normals[indices], albedo=self.albedo[indices])
+        return replace(
+            self, depth=self.depth[indices], normals=self.normals[indices], albedo=self.albedo[indices]
+        )
 
 
 @dataclass
@@ -74,13 +76,14 @@ class Scene:
             if tuple(got) != want:
                 raise SceneError(f"{self.name}: {key} has shape {tuple(got)}, expected {want}")
         if self.images.dim() != 4 or self.images.shape[-1] != 3:
-            raise SceneError(f"{self.name}: images have shape {tuple(self.images.shape)}, expected (N, H, W, 3)")
+            raise SceneError(
+                f"{self.name}: images have shape {tuple(self.images.shape)}, expected (N, H, W, 3)"
+            )
         if len(self.names) != n:
             raise SceneError(f"{self.name}: {len(self.names)} image names for {n} images")
         if self.masks is not None and tuple(self.masks.shape) != tuple(self.images.shape[:3]):
-            raise SceneError(
-                f"{self.name}: masks have shape {tuple(self.masks.shape)}, images {tuple(self.images.shape[:3])}"
-            )
+            masks, images = tuple(self.masks.shape), tuple(self.images.shape[:3])
+            raise SceneError(f"{self.name}: masks have shape {masks}, images {images}")
 
     # ----------------------------------------------------------------- frames
     @property
@@ -132,7 +135,9 @@ class Scene:
     # ---------------------------------------------------------- view selection
     def select(self, views: Sequence[int] | torch.Tensor) -> Scene:
         """A scene with only ``views`` (positions into this scene, in the given order)."""
-        index = torch.as_tensor(list(views) if not isinstance(views, torch.Tensor) else views, dtype=torch.long)
+        index = torch.as_tensor(
+            list(views) if not isinstance(views, torch.Tensor) else views, dtype=torch.long
+        )
         if index.numel() == 0:
             raise ViewSelectionError(f"{self.name}: empty view selection")
         bad = [int(i) for i in index if i < 0 or i >= self.num_views]

@@ -1,0 +1,45 @@
+progressive:
+  _target_: sparsecraft.callbacks.ProgressiveSchedule
+  sdf_levels:
+    _target_: sparsecraft.schedules.ProgressiveLevels
+    n_levels: ${model.sdf_field.n_levels}
+    update_steps: 100
+    start_level: 1
+    start_step: 0
+  background_levels:
+    _target_: sparsecraft.schedules.ProgressiveLevels
+    n_levels: ${model.background_field.n_levels}
+    update_steps: 200
+    start_level: 1
+    start_step: 0
+  base_resolution: ${model.sdf_field.base_resolution}
+  finest_resolution: ${model.sdf_field.finest_resolution}
+  radius: ${model.radius}
+  fd_eps: progressive
+  sigma_factor: 0.5
+  pool_every_n_steps: 500
+occupancy:
+  _target_: sparsecraft.callbacks.OccupancyUpdate
+  every_n_steps: 16
+  warmup_steps: 256
+checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  save_last: true
+  save_top_k: 0
+  every_n_train_steps: 200
+mesh_export:
+  _target_: sparsecraft.callbacks.MeshExport
+  output_dir: ${paths.output_dir}/mesh
+  resolution: 512
+  coarse_resolution: null
+  every_n_steps: 0
+  preview_resolution: 64
+validation_images:
+  _target_: sparsecraft.callbacks.ValidationImages
+test_renders:
+  _target_: sparsecraft.callbacks.TestRenders
+  output_dir: ${paths.output_dir}/renders
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step

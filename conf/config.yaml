@@ -1,0 +1,26 @@
+# sparsecraft: the primary config. Choose an experiment with +experiment=NAME (conf/experiment/).
+defaults:
+  - data: synthetic
+  - mvs: planesweep
+  - model: sparsecraft
+  - system: sparsecraft
+  - trainer: auto
+  - logger: tensorboard
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - ablation: full
+  - debug: null
+  - _self_
+
+# Names the output folder outputs/<name>/<overrides>.
+name: default
+seed: 42
+# Resume from <run dir>/checkpoints/last.ckpt when it exists (the same command continues a killed run).
+resume: true
+fit: true
+test: true
+export_mesh: true
+# Resolution of the mesh used for Chamfer metrics on synthetic scenes (the exported mesh's own
+# resolution is callbacks.mesh_export.resolution).
+chamfer_samples: 100000

@@ -1,0 +1,18 @@
+# @package _global_
+# A few steps on a tiny synthetic scene: checks that everything runs end to end. Applied after the
+# experiment (see sparsecraft.config.apply_debug_preset), so `+experiment=X debug=fast` is fast.
+defaults:
+  - override /logger: none
+data:
+  max_test_views: 1
+  downscale: 2
+trainer:
+  max_steps: 20
+  val_check_interval: 10
+callbacks:
+  checkpoint:
+    every_n_train_steps: 10
+  mesh_export:
+    resolution: 48
+    coarse_resolution: 32
+chamfer_samples: 5000

@@ -1,0 +1,50 @@
+# @package _global_
+# The built-in demo: the synthetic "primitives" scene, 3 views on a DTU-like arc (positions 23, 24, 33),
+# the full method, sized for a 2-core CPU: smaller images, hash grid, sample budget and step count than
+# the DTU configs, with the same schedule shapes (progressive levels through ~70% of the run, Taylor
+# weights 0.001 -> 1 and colour 0.001 -> 0.5 over the run).
+defaults:
+  - override /data: synthetic
+  - override /mvs: planesweep
+name: demo
+data:
+  views: dtu_recon_set0
+  max_test_views: 4
+  scene_loader:
+    width: 200
+    height: 150
+model:
+  num_samples_per_ray: 192
+  background_samples: 16
+  sdf_field:
+    n_levels: 12
+    log2_hashmap_size: 16
+    base_resolution: 16
+    finest_resolution: 512
+  background_field:
+    n_levels: 8
+    log2_hashmap_size: 15
+    finest_resolution: 32
+  occupancy_grid:
+    resolution: 64
+system:
+  eikonal_uniform_points: 512
+  taylor_pairs: 512
+  lr_schedule:
+    constant_steps: 500
+  rays:
+    initial_rays: 256
+    max_rays: 1024
+    target_samples: 5000
+trainer:
+  max_steps: 1000
+  val_check_interval: 250
+callbacks:
+  progressive:
+    sdf_levels: {update_steps: 60}
+    background_levels: {update_steps: 90}
+  checkpoint:
+    every_n_train_steps: 100
+  mesh_export:
+    resolution: 192
+    coarse_resolution: 96

@@ -1,0 +1,20 @@
+# @package _global_
+# DTU novel view synthesis from 3 views (RegNeRF protocol at 400x300: training views are the first 3 of
+# 25, 22, 28, 40, 44, 48, 0, 8, 13; the 25 test views are scored with their masks).
+# python -m sparsecraft.run +experiment=dtu_nvs_3view data.root=/data/DTU/scan21   (1600x1200 images)
+defaults:
+  - override /data: dtu
+  - override /mvs: planesweep
+name: dtu_nvs_3view
+data:
+  views: dtu_nvs_3
+  downscale: 4
+trainer:
+  max_steps: 4000
+system:
+  lr_schedule:
+    constant_steps: 2000
+callbacks:
+  progressive:
+    sdf_levels: {update_steps: 100}
+    background_levels: {update_steps: 200}

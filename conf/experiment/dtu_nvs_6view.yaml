@@ -1,0 +1,20 @@
+# @package _global_
+# DTU novel view synthesis from 6 views (RegNeRF protocol at 400x300: training views are the first 6 of
+# 25, 22, 28, 40, 44, 48, 0, 8, 13; the 25 test views are scored with their masks).
+# python -m sparsecraft.run +experiment=dtu_nvs_6view data.root=/data/DTU/scan21   (1600x1200 images)
+defaults:
+  - override /data: dtu
+  - override /mvs: planesweep
+name: dtu_nvs_6view
+data:
+  views: dtu_nvs_6
+  downscale: 4
+trainer:
+  max_steps: 8000
+system:
+  lr_schedule:
+    constant_steps: 4000
+callbacks:
+  progressive:
+    sdf_levels: {update_steps: 200}
+    background_levels: {update_steps: 400}

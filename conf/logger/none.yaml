@@ -1,0 +1,1 @@
+# No logger (debug and tests).

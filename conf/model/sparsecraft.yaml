@@ -1,0 +1,51 @@
+# SparseCraft's networks as in the official DTU configs (method.md s1, s2).
+_target_: sparsecraft.model.SparseCraftModel
+radius: 1.0
+# Opacity model: neus (cos-annealed discrete alpha, the official code) or hfneus (transparency
+# sigmoid(s f), the paper's Sec. 3.1).
+opacity: neus
+num_samples_per_ray: 1024
+background_samples: 64
+background_far: 10.0
+variance_init: 0.3
+eval_chunk: 2048
+sdf_field:
+  _target_: sparsecraft.fields.sdf.SDFField
+  radius: ${model.radius}
+  n_levels: 32
+  n_features_per_level: 2
+  log2_hashmap_size: 19
+  base_resolution: 4
+  finest_resolution: 2048
+  backend: auto
+  hidden_dim: 64
+  n_hidden_layers: 1
+  feature_dim: 13
+  sphere_init_radius: 0.5
+  weight_norm: true
+  # Softplus(beta=100) is the activation whenever the sphere init is used (decision 0.5).
+  softplus_beta: 100.0
+  include_xyz: true
+  gradient_mode: finite_difference
+radiance_field:
+  _target_: sparsecraft.fields.radiance.RadianceField
+  feature_dim: 16
+  sh_degree: 4
+  hidden_dim: 64
+  n_hidden_layers: 3
+background_field:
+  _target_: sparsecraft.fields.background.BackgroundField
+  radius: ${model.radius}
+  n_levels: 16
+  n_features_per_level: 2
+  log2_hashmap_size: 19
+  base_resolution: 4
+  finest_resolution: 64
+  backend: auto
+  density_hidden_dim: 64
+occupancy_grid:
+  _target_: sparsecraft.render.occupancy.OccupancyGrid
+  resolution: 128
+  radius: ${model.radius}
+  ema_decay: 0.95
+  occ_threshold: 0.001

@@ -1,0 +1,1 @@
+# No MVS cues: the method without stereo regularisation.

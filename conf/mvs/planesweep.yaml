@@ -1,0 +1,20 @@
+# Our learning-free plane-sweep stereo in torch (CPU or GPU): the default where COLMAP has no CUDA.
+_target_: sparsecraft.mvs.planesweep.PlaneSweepConfig
+backend: planesweep
+min_points: 1000
+cache_dir: ${paths.cache_dir}/mvs
+num_sources: 2
+num_depths: null
+depth_step_px: 1.0
+max_depths: 384
+window: 7
+top_k: 2
+min_ncc: 0.5
+min_texture_std: 0.01
+max_reproj_px: 1.0
+max_relative_depth: 0.01
+min_consistent: 1
+radius: ${model.radius}
+use_masks: false
+refine_iterations: 2
+device: null

@@ -1,0 +1,56 @@
+# Losses, optimiser and ray budget of the official DTU 3-view configs (method.md s4, s5).
+_target_: sparsecraft.system.SparseCraftSystem
+taylor_form: projection
+taylor_pairs: 5000
+eikonal_uniform_points: 4096
+cos_anneal_steps: null
+random_background: true
+losses:
+  _target_: sparsecraft.system.LossWeights
+  rgb: {_target_: sparsecraft.schedules.ConstantSchedule, value: 1.0}
+  eikonal: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.1}
+  specular:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 1500
+    start_value: 0.01
+    end_value: 0.0
+    end_step: ${trainer.max_steps}
+  taylor_q:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 0
+    start_value: 0.001
+    end_value: 1.0
+    end_step: ${trainer.max_steps}
+  taylor_p:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 0
+    start_value: 0.001
+    end_value: 1.0
+    end_step: ${trainer.max_steps}
+  mvs_colour:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 0
+    start_value: 0.001
+    end_value: 0.5
+    end_step: ${trainer.max_steps}
+  sdf_zero: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.0}
+  normal: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.0}
+optimizer:
+  _target_: sparsecraft.system.OptimizerSettings
+  lr: 0.01
+  variance_lr: 0.001
+  betas: [0.9, 0.99]
+  eps: 1.0e-15
+  weight_decay: 0.01
+  variance_weight_decay: 0.01
+lr_schedule:
+  _target_: sparsecraft.schedules.ConstantThenExponentialLR
+  constant_steps: 2000
+  max_steps: ${trainer.max_steps}
+  final_factor: 0.1
+rays:
+  _target_: sparsecraft.system.RayBudget
+  initial_rays: 256
+  max_rays: 1024
+  target_samples: null
+  dynamic: true

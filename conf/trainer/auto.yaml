@@ -1,0 +1,12 @@
+_target_: lightning.pytorch.Trainer
+accelerator: auto
+devices: 1
+max_steps: 4000
+precision: 32-true
+val_check_interval: 500
+check_val_every_n_epoch: null
+num_sanity_val_steps: 0
+log_every_n_steps: 10
+enable_model_summary: false
+default_root_dir: ${paths.output_dir}
+deterministic: false

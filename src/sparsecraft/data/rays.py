@@ -1,0 +1,59 @@
+"""Random training rays drawn on the training device from a few posed images."""
+
+from __future__ import annotations
+
+import torch
+
+from sparsecraft.scene.cameras import invert_rigid, rays_from_pixels
+
+
+class TrainRaySampler:
+    """Draws rays with independent random image and pixel indices (``batch_image_sampling``).
+
+    images: (N, H, W, 3) in [0, 1]; intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4) rigid, scene frame;
+    masks: (N, H, W) bool or None. With ``use_masks`` the target colour outside the mask is
+    ``mask_background`` (decision 0.8 of method.md); otherwise masks are ignored in training.
+    """
+
+    def __init__(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        scene_to_camera: torch.Tensor,
+        masks: torch.Tensor | None = None,
+        use_masks: bool = False,
+        mask_background: float = 0.0,
+    ) -> None:
+        self.images = images.float()
+        self.intrinsics = intrinsics.float()
+        self.camera_to_scene = invert_rigid(scene_to_camera.double()).float()
+        self.masks = masks
+        self.use_masks = use_masks and masks is not None
+        self.mask_background = mask_background
+
+    @property
+    def device(self) -> torch.device:
+        return self.images.device
+
+    def to(self, device: torch.device | str) -> TrainRaySampler:
+        self.images = self.images.to(device)
+        self.intrinsics = self.intrinsics.to(device)
+        self.camera_to_scene = self.camera_to_scene.to(device)
+        if self.masks is not None:
+            self.masks = self.masks.to(device)
+        return self
+
+    def sample(self, num_rays: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Returns origins (R, 3), directions (R, 3), rgb (R, 3) and view (R,) for R = num_rays."""
+        n, h, w, _ = self.images.shape
+        kwargs = {"device": self.device, "generator": generator}
+        view = torch.randint(0, n, (num_rays,), **kwargs)
+        row = torch.randint(0, h, (num_rays,), **kwargs)
+        col = torch.randint(0, w, (num_rays,), **kwargs)
+        pixels = torch.stack([col.float() + 0.5, row.float() + 0.5], dim=-1)
+        origins, directions = rays_from_pixels(pixels, self.intrinsics[view], self.camera_to_scene[view])
+        rgb = self.images[view, row, col]
+        if self.use_masks:
+            inside = self.masks[view, row, col][:, None].float()
+            rgb = rgb * inside + self.mask_background * (1.0 - inside)
+        return {"origins": origins, "directions": directions, "rgb": rgb, "view": view}

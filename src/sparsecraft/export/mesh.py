@@ -1,0 +1,181 @@
+"""Mesh extraction: two-pass, block-wise marching cubes of an SDF, vertex normals and colours, written
+atomically as PLY in the world frame."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from skimage.measure import marching_cubes
+
+from sparsecraft.errors import SparseCraftError
+
+
+@dataclass
+class Mesh:
+    """vertices: (V, 3) float32; faces: (F, 3) int64; normals, colours: (V, 3) float32 or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    colours: np.ndarray | None = None
+
+    @property
+    def is_empty(self) -> bool:
+        return self.faces.shape[0] == 0
+
+    def transformed(self, transform: np.ndarray) -> Mesh:
+        """Apply a (4, 4) similarity; normals rotate with it."""
+        linear = transform[:3, :3]
+        vertices = self.vertices @ linear.T + transform[:3, 3]
+        normals = None
+        if self.normals is not None:
+            normals = self.normals @ np.linalg.inv(linear)
+            normals /= np.linalg.norm(normals, axis=-1, keepdims=True).clip(1e-12)
+        return Mesh(vertices.astype(np.float32), self.faces, normals, self.colours)
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        colours = None if self.colours is None else (np.clip(self.colours, 0, 1) * 255).astype(np.uint8)
+        return trimesh.Trimesh(
+            self.vertices, self.faces, vertex_normals=self.normals, vertex_colors=colours, process=False
+        )
+
+
+def _grid_axes(lower: np.ndarray, upper: np.ndarray, resolution: int) -> list[np.ndarray]:
+    return [np.linspace(lower[i], upper[i], resolution) for i in range(3)]
+
+
+@torch.no_grad()
+def _evaluate_block(sdf_fn, xs, ys, zs, device, chunk) -> np.ndarray:
+    grid = torch.stack(
+        torch.meshgrid(
+            torch.as_tensor(xs, dtype=torch.float32),
+            torch.as_tensor(ys, dtype=torch.float32),
+            torch.as_tensor(zs, dtype=torch.float32),
+            indexing="ij",
+        ),
+        dim=-1,
+    ).reshape(-1, 3)
+    values = torch.cat([sdf_fn(part.to(device)).float().cpu() for part in grid.split(chunk)])
+    return values.reshape(len(xs), len(ys), len(zs)).numpy()
+
+
+def marching_cubes_blocks(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    lower: np.ndarray,
+    upper: np.ndarray,
+    resolution: int,
+    block_size: int = 128,
+    device: torch.device | str = "cpu",
+    chunk: int = 262144,
+) -> Mesh:
+    """Zero level set of ``sdf_fn`` on a resolution^3 lattice over the box [lower, upper].
+
+    The lattice is processed in blocks of ``block_size``^3 samples that overlap by one sample, so that
+    neighbouring blocks produce the same boundary vertices, which are merged afterwards. Blocks without a
+    sign change are skipped. sdf_fn maps (P, 3) to (P,). Returns a Mesh with outward faces.
+    """
+    axes = _grid_axes(lower, upper, resolution)
+    spacing = (upper - lower) / (resolution - 1)
+    starts = list(range(0, resolution - 1, block_size - 1))
+    vertices, faces, offset = [], [], 0
+    for i in starts:
+        for j in starts:
+            for k in starts:
+                xs = axes[0][i : i + block_size]
+                ys = axes[1][j : j + block_size]
+                zs = axes[2][k : k + block_size]
+                if min(len(xs), len(ys), len(zs)) < 2:
+                    continue
+                values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk)
+                if values.min() > 0 or values.max() < 0:
+                    continue
+                # Marching cubes on -sdf so that faces wind outward for an inside-negative SDF.
+                verts, tris, _, _ = marching_cubes(-values, level=0.0, spacing=tuple(spacing))
+                verts = verts + np.array([xs[0], ys[0], zs[0]])
+                vertices.append(verts)
+                faces.append(tris + offset)
+                offset += verts.shape[0]
+    if not vertices:
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64))
+    merged = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
+    merged.merge_vertices(digits_vertex=int(max(0, -np.log10(spacing.min() * 1e-3))))
+    merged.remove_unreferenced_vertices()
+    return Mesh(merged.vertices.astype(np.float32), merged.faces.astype(np.int64))
+
+
+def extract_mesh(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    radius: float,
+    resolution: int = 512,
+    coarse_resolution: int | None = None,
+    block_size: int = 128,
+    device: torch.device | str = "cpu",
+) -> Mesh:
+    """Two passes (method.md s8.1): the whole cube [-R, R]^3 at ``coarse_resolution`` (default
+    ``resolution``), then the first mesh's bounding box grown by 10% per side (clamped to the cube) at
+    ``resolution``. Returns the scene-frame mesh (possibly empty)."""
+    cube_lower, cube_upper = np.full(3, -radius), np.full(3, radius)
+    first = marching_cubes_blocks(
+        sdf_fn, cube_lower, cube_upper, coarse_resolution or resolution, block_size, device
+    )
+    if first.is_empty:
+        return first
+    lower, upper = first.vertices.min(axis=0), first.vertices.max(axis=0)
+    margin = 0.1 * (upper - lower)
+    lower = np.maximum(lower - margin, cube_lower)
+    upper = np.minimum(upper + margin, cube_upper)
+    return marching_cubes_blocks(sdf_fn, lower, upper, resolution, block_size, device)
+
+
+@torch.no_grad()
+def attach_normals_and_colours(
+    mesh: Mesh,
+    geometry_fn: Callable[[torch.Tensor], tuple],
+    diffuse_fn: Callable[[torch.Tensor], torch.Tensor] | None,
+    device: torch.device | str = "cpu",
+    chunk: int = 65536,
+) -> Mesh:
+    """Vertex normals from the SDF gradient and diffuse vertex colours from the radiance field.
+
+    geometry_fn: (P, 3) -> (sdf (P,), gradient (P, 3), feature (P, F)); diffuse_fn: feature -> (P, 3).
+    """
+    if mesh.is_empty:
+        return mesh
+    normals, colours = [], []
+    for part in torch.from_numpy(mesh.vertices).split(chunk):
+        _, gradient, feature = geometry_fn(part.to(device))
+        normals.append(torch.nn.functional.normalize(gradient, dim=-1).cpu())
+        if diffuse_fn is not None:
+            colours.append(diffuse_fn(feature).clamp(0, 1).cpu())
+    return Mesh(
+        mesh.vertices,
+        mesh.faces,
+        torch.cat(normals).numpy().astype(np.float32),
+        torch.cat(colours).numpy().astype(np.float32) if colours else None,
+    )
+
+
+def write_mesh_atomic(mesh: Mesh, path: str | Path) -> Path:
+    """Write a PLY through a temporary file in the same folder and rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if mesh.is_empty:
+        raise SparseCraftError(f"refusing to write an empty mesh to {path}: the SDF has no zero crossing")
+    data = mesh.to_trimesh().export(file_type="ply")
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+    return path

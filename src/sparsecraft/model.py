@@ -1,0 +1,138 @@
+"""SparseCraftModel: the fields, the occupancy grid and the learned variance, wired to the renderer.
+
+It only composes: the maths is in ``fields/`` and ``render/``. No Lightning here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from sparsecraft.render.occupancy import OccupancyGrid, sdf_occupancy
+from sparsecraft.render.renderer import render_rays, render_rays_chunked
+
+
+class SparseCraftModel(nn.Module):
+    """SDF field + radiance field (+ optional background field) rendered by occupancy-grid marching.
+
+    sdf_field: exposes ``sdf(points)``, ``sdf_gradient_feature(points, fd_eps)``, ``set_active_levels``.
+    radiance_field: ``forward(feature, directions, normals) -> {"rgb", "specular_logit", ...}``,
+    ``diffuse_rgb(feature)``.
+    background_field: ``forward(points, directions) -> (density, rgb)`` or None (then the background is
+    the fill colour alone).
+    """
+
+    def __init__(
+        self,
+        sdf_field: nn.Module,
+        radiance_field: nn.Module,
+        occupancy_grid: OccupancyGrid,
+        background_field: nn.Module | None = None,
+        radius: float = 1.0,
+        opacity: str = "neus",
+        num_samples_per_ray: int = 1024,
+        background_samples: int = 64,
+        background_far: float = 10.0,
+        variance_init: float = 0.3,
+        eval_chunk: int = 2048,
+    ) -> None:
+        super().__init__()
+        self.sdf_field = sdf_field
+        self.radiance_field = radiance_field
+        self.background_field = background_field
+        self.occupancy_grid = occupancy_grid
+        self.radius = radius
+        self.opacity = opacity
+        self.num_samples_per_ray = num_samples_per_ray
+        # Constant marching step: num_samples_per_ray steps along the cube's diagonal (method.md s2).
+        self.step_size = math.sqrt(3.0) * 2.0 * radius / num_samples_per_ray
+        self.background_samples = background_samples
+        self.background_far = background_far
+        self.eval_chunk = eval_chunk
+        # inv_s = exp(10 v), learned (method.md s1.3).
+        self.variance = nn.Parameter(torch.tensor(float(variance_init)))
+
+    @property
+    def inv_s(self) -> torch.Tensor:
+        return torch.exp(self.variance * 10.0).clamp(1e-6, 1e6)
+
+    def set_progress(self, sdf_levels: int, background_levels: int | None, fd_eps: float) -> None:
+        """Apply the progressive schedule: active hash levels and the finite-difference step."""
+        self.sdf_field.set_active_levels(sdf_levels)
+        if self.background_field is not None and background_levels is not None:
+            self.background_field.set_active_levels(background_levels)
+        self.sdf_field.fd_eps = fd_eps
+
+    # ------------------------------------------------------------ callables
+    def geometry(self, points: torch.Tensor):
+        """points: (P, 3) -> sdf (P,), gradient (P, 3), feature (P, F)."""
+        return self.sdf_field.sdf_gradient_feature(points)
+
+    def colour(self, feature: torch.Tensor, directions: torch.Tensor, normals: torch.Tensor) -> dict:
+        return self.radiance_field(feature, directions, normals)
+
+    @torch.no_grad()
+    def occupancy_eval(self, points: torch.Tensor) -> torch.Tensor:
+        """Occupancy value of points (P, 3): NeuS alpha of a normal-aligned step (method.md s2)."""
+        return sdf_occupancy(self.sdf_field.sdf(points), self.inv_s, self.step_size)
+
+    def update_occupancy(self, warmup: bool, generator: torch.Generator | None = None) -> None:
+        self.occupancy_grid.update(self.occupancy_eval, warmup=warmup, generator=generator)
+
+    # ------------------------------------------------------------ rendering
+    def _render_kwargs(
+        self, cos_anneal_ratio: float, background_color: torch.Tensor, stratified: bool
+    ) -> dict:
+        return dict(
+            sdf_fn=self.geometry,
+            color_fn=self.colour,
+            inv_s=self.inv_s,
+            radius=self.radius,
+            step_size=self.step_size,
+            occupancy_grid=self.occupancy_grid,
+            opacity_model=self.opacity,
+            cos_anneal_ratio=cos_anneal_ratio,
+            stratified=stratified,
+            background_fn=self.background_field,
+            background_samples=self.background_samples,
+            background_far=self.background_far,
+            background_color=background_color,
+        )
+
+    def render(
+        self,
+        origins: torch.Tensor,
+        directions: torch.Tensor,
+        *,
+        cos_anneal_ratio: float,
+        background_color: torch.Tensor,
+        stratified: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> dict:
+        """Training render of rays (R, 3), (R, 3) with per-sample outputs for the losses."""
+        kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified)
+        return render_rays(origins, directions, generator=generator, **kwargs)
+
+    @torch.no_grad()
+    def render_image(
+        self,
+        origins: torch.Tensor,
+        directions: torch.Tensor,
+        *,
+        cos_anneal_ratio: float,
+        background_color: torch.Tensor,
+    ) -> dict:
+        """Evaluation render of rays (..., 3) in chunks; returns rgb (..., 3), depth (...), normal (..., 3),
+        opacity (...)."""
+        shape = origins.shape[:-1]
+        kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified=False)
+        out = render_rays_chunked(
+            origins.reshape(-1, 3), directions.reshape(-1, 3), chunk=self.eval_chunk, **kwargs
+        )
+        return {
+            key: value.reshape(*shape, *value.shape[1:])
+            for key, value in out.items()
+            if torch.is_tensor(value) and value.dim() >= 1 and value.shape[0] == origins[..., 0].numel()
+        }

@@ -1,0 +1,78 @@
+"""The Taylor pair pool: queries q ~ N(p, sigma) around the MVS points, each paired with its nearest
+MVS point and that point's normal and colour (paper Sec. 3.2; method.md s4 and decision 0.6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from sparsecraft.errors import MVSError
+
+
+def queries_per_point_for(num_views: int) -> int:
+    """10 queries per MVS point up to 6 views, 3 above (the official DTU setting)."""
+    return 10 if num_views <= 6 else 3
+
+
+class TaylorPairPool:
+    """Holds the cues (points (M, 3), normals (M, 3), colours (M, 3), scene frame) and a pool of pairs.
+
+    ``regenerate(sigma)`` draws ``queries_per_point`` queries per point with standard deviation ``sigma``,
+    clamped to the [-radius, radius] cube, and pairs each with its nearest MVS point through a KD-tree.
+    ``sample(n)`` draws n pairs with replacement on the requested device (``torch.randint``: no
+    permutation of the pool per step).
+    """
+
+    def __init__(
+        self,
+        points: torch.Tensor,
+        normals: torch.Tensor,
+        colours: torch.Tensor,
+        queries_per_point: int = 10,
+        radius: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        if points.shape[0] == 0:
+            raise MVSError("Taylor pair pool: the MVS cue cloud is empty")
+        if not torch.isfinite(points).all():
+            raise MVSError("Taylor pair pool: the MVS cue cloud has non-finite points")
+        self.points = points.float().cpu()
+        self.normals = torch.nn.functional.normalize(normals.float().cpu(), dim=-1)
+        self.colours = colours.float().cpu()
+        self.queries_per_point = queries_per_point
+        self.radius = radius
+        self.tree = cKDTree(self.points.numpy().astype(np.float64))
+        self.rng = np.random.default_rng(seed)
+        self.sigma: float | None = None
+        self._device_pool: dict[str, torch.Tensor] | None = None
+        self._pool: dict[str, torch.Tensor] | None = None
+
+    def __len__(self) -> int:
+        return 0 if self._pool is None else self._pool["query"].shape[0]
+
+    def regenerate(self, sigma: float) -> None:
+        points = self.points.numpy().astype(np.float64)
+        centres = np.repeat(points, self.queries_per_point, axis=0)
+        queries = centres + self.rng.normal(scale=sigma, size=centres.shape)
+        queries = np.clip(queries, -self.radius, self.radius)
+        _, nearest = self.tree.query(queries, k=1)
+        nearest = torch.from_numpy(nearest.astype(np.int64))
+        self._pool = {
+            "query": torch.from_numpy(queries).float(),
+            "point": self.points[nearest],
+            "normal": self.normals[nearest],
+            "colour": self.colours[nearest],
+        }
+        self._device_pool = None
+        self.sigma = float(sigma)
+
+    def sample(self, n: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None):
+        """n pairs: dict of query (n, 3), point (n, 3), normal (n, 3), colour (n, 3) on ``device``."""
+        if self._pool is None:
+            raise MVSError("Taylor pair pool sampled before regenerate(sigma) was called")
+        device = torch.device(device)
+        if self._device_pool is None or self._device_pool["query"].device != device:
+            self._device_pool = {k: v.to(device) for k, v in self._pool.items()}
+        index = torch.randint(0, len(self), (n,), device=device, generator=generator)
+        return {k: v[index] for k, v in self._device_pool.items()}

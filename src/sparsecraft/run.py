@@ -1,0 +1,197 @@
+"""Entry point: ``python -m sparsecraft.run +experiment=NAME [overrides]``.
+
+Compose the config, instantiate data, model, system and trainer, fit (resuming from ``last.ckpt``), test,
+export the mesh, evaluate it, and write ``metrics.json``. Library errors become one line on stderr and a
+non-zero exit status here, and nowhere else.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from sparsecraft.config import CONFIG_DIR, apply_debug_preset
+from sparsecraft.errors import CheckpointError, ConfigError, SparseCraftError
+
+log = logging.getLogger("sparsecraft")
+
+
+def write_json_atomic(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(handle, "w") as stream:
+        json.dump(payload, stream, indent=2, sort_keys=True)
+    os.replace(temporary, path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(handle, "w") as stream:
+        stream.write(text)
+    os.replace(temporary, path)
+
+
+def check_resumable(output_dir: Path, resolved: dict) -> None:
+    """A run folder's checkpoint can only resume the same model: refuse, naming the differing keys,
+    when ``config.yaml`` there describes another one."""
+    saved_file = output_dir / "config.yaml"
+    if not saved_file.exists():
+        return
+    saved = OmegaConf.to_container(OmegaConf.load(saved_file), resolve=False)
+    differing = sorted(
+        f"model.{key}"
+        for key in set(saved.get("model", {})) | set(resolved.get("model", {}))
+        if saved.get("model", {}).get(key) != resolved.get("model", {}).get(key)
+    )
+    if differing:
+        raise CheckpointError(
+            f"{output_dir / 'checkpoints' / 'last.ckpt'} was trained with another model config "
+            f"({', '.join(differing)} differ): pass resume=false to start over, or choose another name="
+        )
+    changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
+    if changed:
+        log.warning("resuming with changed config sections: %s", ", ".join(changed))
+
+
+def instantiate_node(node, name: str, **kwargs):
+    """hydra.utils.instantiate that names the config group when the node does not fit its target."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as error:
+        raise ConfigError(
+            f"config group '{name}' does not instantiate: {error}".replace("\n", " ")
+        ) from error
+
+
+def build(cfg: DictConfig):
+    """Instantiate (datamodule, system, trainer, callbacks) from a composed config."""
+    import lightning as L
+
+    from sparsecraft.callbacks import AtomicCheckpointIO
+
+    mvs_settings = instantiate_node(cfg.mvs, "mvs") if cfg.get("mvs") else None
+    datamodule = instantiate_node(cfg.data, "data", cues=mvs_settings)
+    model = instantiate_node(cfg.model, "model")
+    system = instantiate_node(cfg.system, "system", model=model)
+    loggers = [
+        instantiate_node(node, f"logger.{key}") for key, node in (cfg.get("logger") or {}).items() if node
+    ]
+    callbacks = {}
+    for key, node in (cfg.get("callbacks") or {}).items():
+        if node is None:
+            continue
+        callback = instantiate_node(node, f"callbacks.{key}")
+        if isinstance(callback, L.pytorch.callbacks.LearningRateMonitor) and not loggers:
+            continue  # it needs a logger to write to
+        callbacks[key] = callback
+    trainer = instantiate_node(
+        cfg.trainer,
+        "trainer",
+        callbacks=list(callbacks.values()),
+        logger=loggers if loggers else False,
+        plugins=[AtomicCheckpointIO()],
+    )
+    return datamodule, system, trainer, callbacks
+
+
+def mesh_metrics(scene_mesh, datamodule, samples: int) -> dict[str, float]:
+    """Chamfer scores of the scene-frame mesh against the exact GT of a synthetic scene, restricted to
+    what the training views see (see eval.chamfer.synthetic_mesh_scores); empty for real data."""
+    from sparsecraft.eval.chamfer import synthetic_mesh_scores
+
+    train = datamodule.train_scene
+    gt = datamodule.full_scene.ground_truth
+    if gt is None or scene_mesh is None:
+        return {}
+    scores = synthetic_mesh_scores(
+        scene_mesh.vertices,
+        scene_mesh.faces,
+        gt.mesh_vertices,
+        gt.mesh_faces,
+        train.intrinsics,
+        train.scene_to_camera,
+        train.height,
+        train.width,
+        n_points=samples,
+    )
+    return {f"mesh/{key}": float(value) for key, value in scores.items()}
+
+
+def print_summary(metrics: dict, output_dir: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"sparsecraft: {output_dir}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key in sorted(metrics):
+        value = metrics[key]
+        table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
+    Console().print(table)
+
+
+def train(cfg: DictConfig) -> dict:
+    import lightning as L
+    from hydra.core.hydra_config import HydraConfig
+
+    hydra_config = HydraConfig.get()
+    cfg = apply_debug_preset(cfg, hydra_config.runtime.choices.get("debug"))
+    output_dir = Path(hydra_config.runtime.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    last = output_dir / "checkpoints" / "last.ckpt"
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    if cfg.resume and last.exists():
+        check_resumable(output_dir, resolved)
+    write_text_atomic(output_dir / "config.yaml", OmegaConf.to_yaml(resolved))
+    L.seed_everything(cfg.seed, workers=True)
+    started = time.time()
+    datamodule, system, trainer, callbacks = build(cfg)
+    datamodule.setup("fit")
+    scene_to_world = datamodule.train_scene.scene_to_world.tolist()
+    write_json_atomic(
+        output_dir / "scene.json", {"scene_to_world": scene_to_world, "name": datamodule.train_scene.name}
+    )
+    checkpoint = str(last) if cfg.resume and last.exists() else None
+    if checkpoint:
+        log.info("resuming from %s", checkpoint)
+    if cfg.fit:
+        trainer.fit(system, datamodule=datamodule, ckpt_path=checkpoint)
+    metrics: dict = {"global_step": int(trainer.global_step)}
+    if cfg.test:
+        trainer.test(system, datamodule=datamodule, verbose=False)
+        metrics.update(system.test_summary())
+    exporter = callbacks.get("mesh_export")
+    if cfg.export_mesh and exporter is not None:
+        if exporter.scene_mesh is None:
+            exporter.export(system, datamodule.train_scene)
+        metrics.update(mesh_metrics(exporter.scene_mesh, datamodule, cfg.chamfer_samples))
+        metrics["mesh/path"] = str(exporter.world_path) if exporter.world_path else "none"
+    metrics["time/total_s"] = time.time() - started
+    write_json_atomic(output_dir / "metrics.json", metrics)
+    print_summary(metrics, output_dir)
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    try:
+        metrics = train(cfg)
+    except SparseCraftError as error:
+        print(f"sparsecraft: error: {error}".replace("\n", " "), file=sys.stderr)
+        sys.exit(2)
+    return metrics.get("test/psnr")
+
+
+if __name__ == "__main__":
+    main()

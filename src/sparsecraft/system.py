@@ -1,0 +1,286 @@
+"""SparseCraftSystem: the LightningModule. It orchestrates the pure functions of ``losses``, the model's
+rendering and the optimiser; schedules and progress live in typed objects and callbacks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import lightning as L
+import torch
+
+from sparsecraft import losses as loss_terms
+from sparsecraft.errors import ConfigError
+from sparsecraft.eval.image_metrics import psnr as psnr_metric
+from sparsecraft.model import SparseCraftModel
+from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
+from sparsecraft.render.renderer import next_train_ray_count
+from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR
+
+TAYLOR_FORMS = ("scalar", "projection")
+
+
+def _zero() -> ConstantSchedule:
+    return ConstantSchedule(0.0)
+
+
+@dataclass
+class LossWeights:
+    """A weight schedule per loss term; a term whose weight is 0 at a step is not computed."""
+
+    rgb: object = field(default_factory=lambda: ConstantSchedule(1.0))
+    eikonal: object = field(default_factory=lambda: ConstantSchedule(0.1))
+    specular: object = field(default_factory=_zero)
+    taylor_q: object = field(default_factory=_zero)
+    taylor_p: object = field(default_factory=_zero)
+    mvs_colour: object = field(default_factory=_zero)
+    sdf_zero: object = field(default_factory=_zero)
+    normal: object = field(default_factory=_zero)
+
+    def at(self, step: int) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)(step)) for f in fields(self)}
+
+
+@dataclass
+class OptimizerSettings:
+    """AdamW settings; weight decay is explicit per group (method.md decision 0.4)."""
+
+    lr: float = 0.01
+    variance_lr: float = 0.001
+    betas: tuple[float, float] = (0.9, 0.99)
+    eps: float = 1e-15
+    weight_decay: float = 0.01
+    variance_weight_decay: float = 0.01
+
+
+@dataclass
+class RayBudget:
+    """Rays per step: start at ``initial_rays`` and adapt toward ``target_samples`` samples per step
+    (default initial_rays * (samples per ray + background samples)), capped at ``max_rays``."""
+
+    initial_rays: int = 256
+    max_rays: int = 1024
+    target_samples: int | None = None
+    dynamic: bool = True
+
+
+class SparseCraftSystem(L.LightningModule):
+    def __init__(
+        self,
+        model: SparseCraftModel,
+        losses: LossWeights,
+        optimizer: OptimizerSettings,
+        lr_schedule: ConstantThenExponentialLR,
+        rays: RayBudget,
+        eikonal_uniform_points: int = 4096,
+        taylor_form: str = "projection",
+        taylor_pairs: int = 5000,
+        cos_anneal_steps: int | None = None,
+        random_background: bool = True,
+    ) -> None:
+        super().__init__()
+        if taylor_form not in TAYLOR_FORMS:
+            raise ConfigError(f"system.taylor_form must be one of {TAYLOR_FORMS}, got {taylor_form!r}")
+        self.model = model
+        self.losses = losses
+        self.optimizer_settings = optimizer
+        self.lr_schedule = lr_schedule
+        self.rays = rays
+        self.eikonal_uniform_points = eikonal_uniform_points
+        self.taylor_form = taylor_form
+        self.taylor_pairs = taylor_pairs
+        self.cos_anneal_steps = cos_anneal_steps
+        self.random_background = random_background
+        # Checkpointed so that a resumed run continues with the same ray count.
+        self.register_buffer("train_num_rays", torch.tensor(rays.initial_rays, dtype=torch.long))
+        self.ray_sampler = None
+        self.taylor_pool = None
+        self.test_results: list[dict] = []
+
+    # ------------------------------------------------------------- wiring
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is not None:
+            self.ray_sampler = datamodule.ray_sampler
+            self.taylor_pool = datamodule.taylor_pool
+
+    def on_fit_start(self) -> None:
+        if self.ray_sampler is not None:
+            self.ray_sampler.to(self.device)
+
+    @property
+    def target_samples(self) -> int:
+        if self.rays.target_samples is not None:
+            return self.rays.target_samples
+        per_ray = self.model.num_samples_per_ray
+        if self.model.background_field is not None:
+            per_ray += self.model.background_samples
+        return self.rays.initial_rays * per_ray
+
+    def current_cos_anneal_ratio(self) -> float:
+        end = self.cos_anneal_steps if self.cos_anneal_steps is not None else self.trainer.max_steps
+        return cos_anneal(self.global_step, end)
+
+    # ----------------------------------------------------------- training
+    def training_step(self, batch, batch_idx):
+        step = self.global_step
+        weights = self.losses.at(step)
+        rays = self.ray_sampler.sample(int(self.train_num_rays))
+        if self.random_background:
+            background = torch.rand(3, device=self.device)
+        else:
+            background = torch.zeros(3, device=self.device)
+        out = self.model.render(
+            rays["origins"],
+            rays["directions"],
+            cos_anneal_ratio=self.current_cos_anneal_ratio(),
+            background_color=background,
+            stratified=True,
+        )
+        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out["rgb"], rays["rgb"])}
+        if weights["eikonal"] > 0:
+            gradients = [out["sample_gradients"]]
+            if self.eikonal_uniform_points > 0:
+                radius = self.model.radius
+                points = (torch.rand(self.eikonal_uniform_points, 3, device=self.device) * 2 - 1) * radius
+                gradients.append(self.model.geometry(points)[1])
+            terms["eikonal"] = loss_terms.eikonal(torch.cat(gradients))
+        if weights["specular"] > 0 and out.get("sample_specular") is not None:
+            terms["specular"] = loss_terms.specular_regulariser(out["sample_specular"])
+        cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")
+        if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
+            terms.update(self.cue_losses(weights))
+
+        loss = sum(weights[name] * value for name, value in terms.items())
+        for name, value in terms.items():
+            self.log(f"train/{name}", value.detach(), on_step=True)
+        self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
+        self.log(
+            "train/psnr", -10 * torch.log10(((out["rgb"] - rays["rgb"]) ** 2).mean().detach()), prog_bar=True
+        )
+        self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
+        self.log("train/num_rays", float(self.train_num_rays), on_step=True)
+        self.log("train/num_samples", float(out["num_samples"]), on_step=True)
+        self.log(
+            "train/occupied_fraction", float(self.model.occupancy_grid.occupied_fraction()), on_step=True
+        )
+
+        if self.rays.dynamic:
+            # num_samples counts foreground and background samples, like the target.
+            new_rays = next_train_ray_count(
+                int(self.train_num_rays), int(out["num_samples"]), self.target_samples, self.rays.max_rays
+            )
+            self.train_num_rays.fill_(new_rays)
+        return loss
+
+    def cue_losses(self, weights: dict[str, float]) -> dict[str, torch.Tensor]:
+        """Taylor, MVS-colour and direct-supervision terms on pairs (q, p) drawn from the pool."""
+        pairs = self.taylor_pool.sample(self.taylor_pairs, device=self.device)
+        q, p, normal_p, colour_p = pairs["query"], pairs["point"], pairs["normal"], pairs["colour"]
+        n = q.shape[0]
+        sdf, gradient, feature = self.model.geometry(torch.cat([q, p]))
+        sdf_q, sdf_p = sdf[:n], sdf[n:]
+        grad_q, grad_p = gradient[:n], gradient[n:]
+        terms = {}
+        if weights["taylor_q"] > 0:
+            if self.taylor_form == "scalar":
+                terms["taylor_q"] = loss_terms.taylor_q_scalar(sdf_q, grad_q, q, p)
+            else:
+                terms["taylor_q"] = loss_terms.taylor_q_projection(sdf_q, grad_q, q, p)
+        if weights["taylor_p"] > 0:
+            if self.taylor_form == "scalar":
+                terms["taylor_p"] = loss_terms.taylor_p_scalar(sdf_q, grad_p, normal_p, q, p)
+            else:
+                terms["taylor_p"] = loss_terms.taylor_p_projection(sdf_q, normal_p, q, p)
+        if weights["mvs_colour"] > 0:
+            diffuse = self.model.radiance_field.diffuse_rgb(feature[n:])
+            terms["mvs_colour"] = loss_terms.mvs_colour_l1(diffuse, colour_p)
+        if weights["sdf_zero"] > 0:
+            terms["sdf_zero"] = loss_terms.sdf_zero_at_points(sdf_p)
+        if weights["normal"] > 0:
+            terms["normal"] = loss_terms.normal_alignment(grad_p, normal_p)
+        return terms
+
+    # -------------------------------------------------------- evaluation
+    def render_view(self, scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
+        """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device."""
+        from sparsecraft.scene.cameras import image_rays
+
+        origins, directions = image_rays(
+            scene.intrinsics[index], scene.scene_to_camera[index], scene.height, scene.width
+        )
+        out = self.model.render_image(
+            origins.to(self.device),
+            directions.to(self.device),
+            cos_anneal_ratio=self.current_cos_anneal_ratio(),
+            background_color=torch.full((3,), background, device=self.device),
+        )
+        out["rgb"] = out["rgb"].clamp(0, 1)
+        out["gt"] = scene.images[index].to(self.device)
+        return out
+
+    def validation_step(self, batch, batch_idx):
+        scene = self.trainer.datamodule.val_scene
+        out = self.render_view(scene, int(batch[0]))
+        value = psnr_metric(out["rgb"], out["gt"])
+        self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
+        return out
+
+    def test_step(self, batch, batch_idx):
+        from sparsecraft.eval.image_metrics import image_metrics
+
+        scene = self.trainer.datamodule.test_scene
+        index = int(batch[0])
+        out = self.render_view(scene, index)
+        mask = None if scene.masks is None else scene.masks[index].to(self.device)
+        datamodule = self.trainer.datamodule
+        metrics = image_metrics(out["rgb"], out["gt"], mask=mask, lpips_model=datamodule.lpips_model)
+        if datamodule.lpips_model is None:
+            metrics["lpips_unavailable"] = datamodule.lpips_unavailable
+        metrics["view"] = int(scene.view_ids[index])
+        self.test_results.append(metrics)
+        out["name"] = scene.names[index]
+        return out
+
+    def on_test_epoch_start(self) -> None:
+        self.test_results = []
+
+    def test_summary(self) -> dict[str, float]:
+        """Mean of every numeric per-view test metric, prefixed ``test/``."""
+        summary: dict[str, float] = {}
+        if not self.test_results:
+            return summary
+        keys = [k for k, v in self.test_results[0].items() if isinstance(v, (int, float)) and k != "view"]
+        for key in keys:
+            values = [r[key] for r in self.test_results if isinstance(r.get(key), (int, float))]
+            summary[f"test/{key}"] = float(sum(values) / len(values))
+        for key, value in self.test_results[0].items():
+            if isinstance(value, str):
+                summary[f"test/{key}"] = value
+        return summary
+
+    # -------------------------------------------------------- optimiser
+    def configure_optimizers(self):
+        settings = self.optimizer_settings
+        groups = []
+        for name in ("sdf_field", "radiance_field", "background_field"):
+            module = getattr(self.model, name)
+            if module is not None:
+                groups.append(
+                    {
+                        "params": list(module.parameters()),
+                        "lr": settings.lr,
+                        "weight_decay": settings.weight_decay,
+                        "name": name,
+                    }
+                )
+        groups.append(
+            {
+                "params": [self.model.variance],
+                "lr": settings.variance_lr,
+                "weight_decay": settings.variance_weight_decay,
+                "name": "variance",
+            }
+        )
+        optimizer = torch.optim.AdamW(groups, betas=tuple(settings.betas), eps=settings.eps)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self.lr_schedule)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
