@@ -12,6 +12,7 @@ from torch.nn.utils import parametrize
 
 import sparsecraft.fields as fields_package
 from sparsecraft.errors import ConfigError
+from sparsecraft.fields.mlp import fibonacci_directions
 from sparsecraft.fields import (
     MLP,
     BackgroundField,
@@ -161,7 +162,9 @@ def test_sphere_init_wide_relu_limit_is_the_sphere_sdf():
     """With many ReLU units the geometric init converges to |x| - 0.5R (hidden-unit noise ~ 1.5/sqrt(h))."""
     torch.manual_seed(3)
     radius = 2.0
-    field = SDFField(radius=radius, hidden_dim=4096, activation="relu", weight_norm=False, **SMALL_GRID)
+    field = SDFField(
+        radius=radius, hidden_dim=4096, activation="relu", weight_norm=False, sphere_init_mode="random", **SMALL_GRID
+    )
     generator = torch.Generator().manual_seed(3)
     points = (torch.rand(2000, 3, generator=generator) * 2 - 1) * radius
     with torch.no_grad():
@@ -172,12 +175,10 @@ def test_sphere_init_wide_relu_limit_is_the_sphere_sdf():
     assert torch.all((radii / (0.5 * radius) - 1.0).abs() < 0.1)
 
 
-def test_sphere_init_default_network_starts_as_a_rough_sphere():
-    """Width 64, Softplus(100), weight norm: a star-shaped blob around the 0.5R sphere.
-
-    Per direction the radius varies by ~25% (64 random hidden units, noise ~ 1.5/sqrt(h)). Averaged
-    over directions and seeds the radius is ~6% above 0.5R and the radial slope ~6% below 1: Softplus(100)
-    exceeds ReLU by up to log(2)/100 per unit, which matters at pre-activations ~ sqrt(2/h)|x|.
+def test_random_sphere_init_starts_as_a_rough_sphere():
+    """The official random draw at width 64, Softplus(100), weight norm: a star-shaped blob around the
+    0.5R sphere. Per direction the radius varies by ~25% (64 random hidden units, noise ~ 1.5/sqrt(h));
+    the default "spread" mode removes that (see test_sphere_init_exports_a_sphere_of_half_the_radius).
     """
     radius = 1.0
     generator = torch.Generator().manual_seed(4)
@@ -185,7 +186,7 @@ def test_sphere_init_default_network_starts_as_a_rough_sphere():
     mean_radii, mean_slopes = [], []
     for seed in range(6):
         torch.manual_seed(seed)
-        field = SDFField(radius=radius, **SMALL_GRID).double()
+        field = SDFField(radius=radius, sphere_init_mode="random", **SMALL_GRID).double()
         with torch.no_grad():
             assert field.sdf(torch.zeros(1, 3, dtype=torch.float64)).item() < 0
             corners = torch.tensor([[1.0, 1.0, 1.0], [-1.0, 1.0, -1.0]], dtype=torch.float64)
@@ -199,14 +200,25 @@ def test_sphere_init_default_network_starts_as_a_rough_sphere():
 
 def test_sphere_init_weights_follow_the_recipe():
     torch.manual_seed(5)
-    mlp = MLP(3 + 64, 13, hidden_dim=64, n_hidden_layers=2, activation="softplus", sphere_init=0.5)
+    mlp = MLP(
+        3 + 64, 13, hidden_dim=64, n_hidden_layers=2, activation="softplus", sphere_init=0.5,
+        sphere_init_mode="random",
+    )
     first, hidden, last = mlp.layers[0], mlp.layers[2], mlp.layers[4]
     assert isinstance(mlp.layers[1], torch.nn.Softplus) and mlp.layers[1].beta == 100.0
     assert torch.all(first.bias == 0) and torch.all(first.weight[:, 3:] == 0)
     assert first.weight[:, :3].std().item() == pytest.approx(math.sqrt(2 / 64), rel=0.15)
     assert torch.all(hidden.bias == 0)
     assert hidden.weight.std().item() == pytest.approx(math.sqrt(2 / 64), rel=0.1)
-    assert torch.all(last.bias == -0.5)
+    # The output bias is -r, then shifted so that the mean output on the r-sphere is zero.
+    sphere = 0.5 * fibonacci_directions(4096)
+    inputs = torch.cat([sphere, torch.zeros(4096, 64)], dim=1)
+    with torch.no_grad():
+        assert mlp(inputs).mean(dim=0).abs().max() < 1e-5
+    assert (last.bias + 0.5).abs().max() < 0.1
+    spread = MLP(3, 13, hidden_dim=64, sphere_init=0.5)
+    norms = spread.layers[0].weight.norm(dim=1)
+    assert torch.allclose(norms, torch.full_like(norms, math.sqrt(2 / 64) * math.sqrt(3)), rtol=1e-5)
     assert last.weight.mean().item() == pytest.approx(math.sqrt(math.pi / 64), rel=1e-3)
     assert last.weight.std().item() < 1e-3
     weight_normed = MLP(3, 1, 8, 1, sphere_init=0.5, weight_norm=True)
@@ -322,3 +334,16 @@ def test_fields_run_in_float32_on_cpu_without_hard_cuda_calls():
         assert ".cuda(" not in text, source.name
         for forbidden in ("lightning", "sparsecraft.render", "sparsecraft.data"):
             assert f"import {forbidden}" not in text and f"from {forbidden}" not in text, source.name
+
+
+@pytest.mark.parametrize("radius", [1.0, 2.0])
+def test_sphere_init_exports_a_sphere_of_half_the_radius(radius):
+    from sparsecraft.export.mesh import extract_mesh
+
+    torch.manual_seed(3)
+    field = SDFField(radius=radius, n_levels=8, log2_hashmap_size=14, base_resolution=8, finest_resolution=128)
+    with torch.no_grad():
+        mesh = extract_mesh(field.sdf, radius, resolution=96, coarse_resolution=48)
+    distances = np.linalg.norm(mesh.vertices, axis=1)
+    assert len(mesh.faces) > 1000
+    assert np.abs(distances / (0.5 * radius) - 1.0).max() < 0.01

@@ -22,6 +22,8 @@ sdf_field:
   n_hidden_layers: 1
   feature_dim: 13
   sphere_init_radius: 0.5
+  # spread: equal-norm first-layer directions (a round sphere); random: the official N(0, 2/h) draw.
+  sphere_init_mode: spread
   weight_norm: true
   # Softplus(beta=100) is the activation whenever the sphere init is used (decision 0.5).
   softplus_beta: 100.0

@@ -14,7 +14,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from sparsecraft.data.rays import TrainRaySampler
 from sparsecraft.scene.scene import Scene
-from sparsecraft.scene.splits import resolve_views, test_views
+from sparsecraft.scene.splits import evenly_spread, resolve_views, test_views
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +45,7 @@ class SceneDataModule(L.LightningDataModule):
     views: training views, explicit indices or a named split (see ``scene.splits``).
     test_view_spec: held-out views; None = all views the split does not exclude.
     max_val_views: how many test views the periodic validation renders.
+    max_test_views: at most this many held-out views (evenly spread over them) are tested; None = all.
     downscale: image resampling factor (intrinsics follow).
     cues: an MVS cue configuration (see ``sparsecraft.mvs``) or None for no MVS regularisation.
     """
@@ -106,8 +107,8 @@ class SceneDataModule(L.LightningDataModule):
             held_out = test_views(self.views, scene.num_views)
         else:
             held_out = resolve_views(self.test_view_spec, scene.num_views)
-        if self.max_test_views is not None:
-            held_out = held_out[: self.max_test_views]
+        if self.max_test_views is not None and len(held_out) > self.max_test_views:
+            held_out = [held_out[i] for i in evenly_spread(self.max_test_views, len(held_out))]
         self.full_scene = scene
         self.train_scene = scene.select(train_ids).downscale(self.downscale)
         self.test_scene = scene.select(held_out).downscale(self.downscale) if held_out else self.train_scene

@@ -43,6 +43,11 @@ class MLP(nn.Module):
 
     sphere_init: radius r of the sphere the network starts as (geometric init on the first
     ``n_xyz_inputs`` inputs), or None for Kaiming-uniform weights and zero biases.
+    sphere_init_mode: "random" draws the first layer's xyz weights from N(0, 2/h) (SAL / the official
+    code); "spread" gives them equal norms along a Fibonacci spiral of directions, which has the same
+    expected function but removes the seed-dependent lumps of a random draw (about +-25% of the
+    radius at width 64). Either way the output bias is then shifted so that the network's mean value on
+    the sphere of radius r is exactly zero (Softplus(beta) adds a small positive offset to ReLU's).
     weight_norm: reparametrise every linear layer as g * v / |v| (applied after the init, so the initial
     function is unchanged).
     """
@@ -58,8 +63,11 @@ class MLP(nn.Module):
         sphere_init: float | None = None,
         softplus_beta: float = 100.0,
         n_xyz_inputs: int = 3,
+        sphere_init_mode: str = "spread",
     ) -> None:
         super().__init__()
+        if sphere_init_mode not in SPHERE_INIT_MODES:
+            raise ConfigError(f"MLP sphere_init_mode must be one of {SPHERE_INIT_MODES}, got {sphere_init_mode!r}")
         if n_hidden_layers < 1:
             raise ConfigError(f"MLP n_hidden_layers must be >= 1, got {n_hidden_layers}")
         if in_dim < 1 or out_dim < 1 or hidden_dim < 1:
@@ -81,13 +89,25 @@ class MLP(nn.Module):
             if sphere_init is None:
                 _kaiming_init(linear)
             else:
-                _sphere_init(linear, is_first, is_last, float(sphere_init), n_xyz_inputs)
+                _sphere_init(linear, is_first, is_last, float(sphere_init), n_xyz_inputs, sphere_init_mode)
             if weight_norm:
                 linear = apply_weight_norm(linear)
             layers.append(linear)
             if not is_last:
                 layers.append(make_activation(activation, softplus_beta))
         self.layers = nn.Sequential(*layers)
+        if sphere_init is not None:
+            self._centre_on_sphere(float(sphere_init), n_xyz_inputs)
+
+    @torch.no_grad()
+    def _centre_on_sphere(self, radius: float, n_xyz_inputs: int, n_directions: int = 4096) -> None:
+        """Shift the output bias so that the mean output on the sphere |xyz| = radius (other inputs 0,
+        where the init gives them zero weight) is exactly zero."""
+        inputs = torch.zeros(n_directions, self.in_dim)
+        inputs[:, :n_xyz_inputs] = radius * fibonacci_directions(n_directions)[:, :n_xyz_inputs]
+        mean = self.layers(inputs).mean(dim=0)
+        last = self.layers[-1]
+        last.bias.sub_(mean)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
@@ -98,7 +118,22 @@ def _kaiming_init(linear: nn.Linear) -> None:
     nn.init.zeros_(linear.bias)
 
 
-def _sphere_init(linear: nn.Linear, is_first: bool, is_last: bool, radius: float, n_xyz_inputs: int) -> None:
+SPHERE_INIT_MODES = ("spread", "random")
+
+
+def fibonacci_directions(count: int) -> torch.Tensor:
+    """count nearly uniformly spread unit vectors (count, 3) on a Fibonacci spiral."""
+    index = torch.arange(count, dtype=torch.float64) + 0.5
+    polar = torch.arccos(1.0 - 2.0 * index / count)
+    azimuth = math.pi * (1.0 + math.sqrt(5.0)) * index
+    return torch.stack(
+        [torch.cos(azimuth) * torch.sin(polar), torch.sin(azimuth) * torch.sin(polar), torch.cos(polar)], dim=-1
+    ).float()
+
+
+def _sphere_init(
+    linear: nn.Linear, is_first: bool, is_last: bool, radius: float, n_xyz_inputs: int, mode: str = "random"
+) -> None:
     fan_in, fan_out = linear.in_features, linear.out_features
     with torch.no_grad():
         if is_last:
@@ -107,7 +142,12 @@ def _sphere_init(linear: nn.Linear, is_first: bool, is_last: bool, radius: float
         elif is_first:
             nn.init.zeros_(linear.bias)
             nn.init.zeros_(linear.weight)
-            nn.init.normal_(linear.weight[:, :n_xyz_inputs], mean=0.0, std=math.sqrt(2) / math.sqrt(fan_out))
+            std = math.sqrt(2) / math.sqrt(fan_out)
+            if mode == "spread" and n_xyz_inputs == 3:
+                # Equal norms: the RMS norm of a random N(0, std^2 I_3) row, along spread directions.
+                linear.weight[:, :3] = fibonacci_directions(fan_out) * std * math.sqrt(3.0)
+            else:
+                nn.init.normal_(linear.weight[:, :n_xyz_inputs], mean=0.0, std=std)
         else:
             nn.init.zeros_(linear.bias)
             nn.init.normal_(linear.weight, mean=0.0, std=math.sqrt(2) / math.sqrt(fan_out))

@@ -50,6 +50,7 @@ class SDFField(nn.Module):
         n_hidden_layers: int = 1,
         feature_dim: int = 13,
         sphere_init_radius: float | None = 0.5,
+        sphere_init_mode: str = "spread",
         weight_norm: bool = True,
         activation: str = "softplus",
         softplus_beta: float = 100.0,
@@ -94,6 +95,7 @@ class SDFField(nn.Module):
             activation=activation,
             weight_norm=weight_norm,
             sphere_init=sphere_init_radius,
+            sphere_init_mode=sphere_init_mode,
             softplus_beta=softplus_beta,
             n_xyz_inputs=3,
         )
