@@ -2,7 +2,9 @@
 # The built-in demo: the synthetic "primitives" scene, 3 views on a DTU-like arc (positions 23, 24, 33),
 # the full method, sized for a 2-core CPU: smaller images, hash grid, sample budget and step count than
 # the DTU configs, with the same schedule shapes (progressive levels through ~70% of the run, Taylor
-# weights 0.001 -> 1 and colour 0.001 -> 0.5 over the run).
+# weights 0.001 -> 1 and colour 0.001 -> 0.5 over the run). Unlike the DTU configs it trains on the
+# object masks with a constant black background (data.use_masks, no background field): a CPU budget of
+# a few hundred steps is too short for the learned background to separate from the object.
 defaults:
   - override /data: synthetic
   - override /mvs: planesweep
@@ -10,6 +12,8 @@ name: demo
 data:
   views: dtu_recon_set0
   max_test_views: 4
+  use_masks: true
+  mask_background: 0.0
   scene_loader:
     width: 200
     height: 150
@@ -21,13 +25,13 @@ model:
     log2_hashmap_size: 16
     base_resolution: 16
     finest_resolution: 512
-  background_field:
-    n_levels: 8
-    log2_hashmap_size: 15
-    finest_resolution: 32
+  background_field: null
   occupancy_grid:
     resolution: 64
+    # Faster forgetting than nerfacc's 0.95: cells freed within ~200 steps, not ~2000.
+    ema_decay: 0.6
 system:
+  random_background: false
   eikonal_uniform_points: 512
   taylor_pairs: 512
   lr_schedule:
@@ -35,14 +39,14 @@ system:
   rays:
     initial_rays: 256
     max_rays: 1024
-    target_samples: 5000
+    target_samples: 6000
 trainer:
   max_steps: 1000
   val_check_interval: 250
 callbacks:
   progressive:
     sdf_levels: {update_steps: 60}
-    background_levels: {update_steps: 90}
+    background_levels: null
   checkpoint:
     every_n_train_steps: 100
   mesh_export:

@@ -9,6 +9,9 @@ background_samples: 64
 background_far: 10.0
 variance_init: 0.3
 eval_chunk: 2048
+# true: occupancy cells deep inside the object are skipped too (same image, far fewer samples on a CPU);
+# false: the official grid, where the interior stays occupied.
+occupancy_skips_interior: true
 sdf_field:
   _target_: sparsecraft.fields.sdf.SDFField
   radius: ${model.radius}

@@ -37,6 +37,7 @@ class SparseCraftModel(nn.Module):
         background_far: float = 10.0,
         variance_init: float = 0.3,
         eval_chunk: int = 2048,
+        occupancy_skips_interior: bool = True,
     ) -> None:
         super().__init__()
         self.sdf_field = sdf_field
@@ -51,6 +52,7 @@ class SparseCraftModel(nn.Module):
         self.background_samples = background_samples
         self.background_far = background_far
         self.eval_chunk = eval_chunk
+        self.occupancy_skips_interior = occupancy_skips_interior
         # inv_s = exp(10 v), learned (method.md s1.3).
         self.variance = nn.Parameter(torch.tensor(float(variance_init)))
 
@@ -75,8 +77,18 @@ class SparseCraftModel(nn.Module):
 
     @torch.no_grad()
     def occupancy_eval(self, points: torch.Tensor) -> torch.Tensor:
-        """Occupancy value of points (P, 3): NeuS alpha of a normal-aligned step (method.md s2)."""
-        return sdf_occupancy(self.sdf_field.sdf(points), self.inv_s, self.step_size)
+        """Occupancy value of points (P, 3): NeuS alpha of a normal-aligned step (method.md s2).
+
+        With ``occupancy_skips_interior`` the alpha is taken of |sdf|, so cells deep inside the object are
+        empty as well as those far outside: a ray's transmittance is already ~0 once it has crossed the
+        surface band, and an exiting crossing has NeuS alpha 0, so the image is unchanged while the
+        samples inside solid objects (most of them early in training) are never evaluated. The official
+        code marks the interior occupied (``occupancy_skips_interior: false``).
+        """
+        sdf = self.sdf_field.sdf(points)
+        if self.occupancy_skips_interior:
+            sdf = sdf.abs()
+        return sdf_occupancy(sdf, self.inv_s, self.step_size)
 
     def update_occupancy(self, warmup: bool, generator: torch.Generator | None = None) -> None:
         self.occupancy_grid.update(self.occupancy_eval, warmup=warmup, generator=generator)

@@ -202,7 +202,8 @@ class SparseCraftSystem(L.LightningModule):
 
     # -------------------------------------------------------- evaluation
     def render_view(self, scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
-        """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device."""
+        """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, with
+        the datamodule's evaluation target as ``gt``."""
         from sparsecraft.scene.cameras import image_rays
 
         origins, directions = image_rays(
@@ -215,12 +216,13 @@ class SparseCraftSystem(L.LightningModule):
             background_color=torch.full((3,), background, device=self.device),
         )
         out["rgb"] = out["rgb"].clamp(0, 1)
-        out["gt"] = scene.images[index].to(self.device)
+        out["gt"] = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
         return out
 
     def validation_step(self, batch, batch_idx):
         scene = self.trainer.datamodule.val_scene
-        out = self.render_view(scene, int(batch[0]))
+        background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
+        out = self.render_view(scene, int(batch[0]), background)
         value = psnr_metric(out["rgb"], out["gt"])
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
         return out
@@ -230,7 +232,8 @@ class SparseCraftSystem(L.LightningModule):
 
         scene = self.trainer.datamodule.test_scene
         index = int(batch[0])
-        out = self.render_view(scene, index)
+        background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
+        out = self.render_view(scene, index, background)
         mask = None if scene.masks is None else scene.masks[index].to(self.device)
         datamodule = self.trainer.datamodule
         metrics = image_metrics(out["rgb"], out["gt"], mask=mask, lpips_model=datamodule.lpips_model)

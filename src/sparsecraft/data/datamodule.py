@@ -154,6 +154,15 @@ class SceneDataModule(L.LightningDataModule):
             self.lpips_unavailable = str(error)
             log.warning("LPIPS unavailable: %s", error)
 
+    def evaluation_target(self, scene: Scene, index: int) -> torch.Tensor:
+        """The image a render of view ``index`` is compared with (H, W, 3): composited on the constant
+        training background when training uses masks, so both sides of the comparison agree."""
+        image = scene.images[index]
+        if self.use_masks and scene.masks is not None:
+            inside = scene.masks[index][..., None].to(image.dtype)
+            image = image * inside + self.mask_background * (1.0 - inside)
+        return image
+
     @property
     def val_scene(self) -> Scene:
         return self.test_scene

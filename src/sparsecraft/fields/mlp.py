@@ -67,7 +67,9 @@ class MLP(nn.Module):
     ) -> None:
         super().__init__()
         if sphere_init_mode not in SPHERE_INIT_MODES:
-            raise ConfigError(f"MLP sphere_init_mode must be one of {SPHERE_INIT_MODES}, got {sphere_init_mode!r}")
+            raise ConfigError(
+                f"MLP sphere_init_mode must be one of {SPHERE_INIT_MODES}, got {sphere_init_mode!r}"
+            )
         if n_hidden_layers < 1:
             raise ConfigError(f"MLP n_hidden_layers must be >= 1, got {n_hidden_layers}")
         if in_dim < 1 or out_dim < 1 or hidden_dim < 1:
@@ -127,7 +129,8 @@ def fibonacci_directions(count: int) -> torch.Tensor:
     polar = torch.arccos(1.0 - 2.0 * index / count)
     azimuth = math.pi * (1.0 + math.sqrt(5.0)) * index
     return torch.stack(
-        [torch.cos(azimuth) * torch.sin(polar), torch.sin(azimuth) * torch.sin(polar), torch.cos(polar)], dim=-1
+        [torch.cos(azimuth) * torch.sin(polar), torch.sin(azimuth) * torch.sin(polar), torch.cos(polar)],
+        dim=-1,
     ).float()
 
 

@@ -1,0 +1,122 @@
+"""End-to-end runs of the real command on tiny built-in scenes (CPU, minutes)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+# A small but complete configuration: 9 views of the synthetic scene at 64x48, no MVS cues.
+TINY = [
+    "+experiment=demo",
+    "ablation=none",
+    "data.views=9",
+    "data.max_test_views=2",
+    "data.scene_loader.width=64",
+    "data.scene_loader.height=48",
+    "model.num_samples_per_ray=128",
+    "system.rays.target_samples=3000",
+    "logger=tensorboard",
+    "callbacks.mesh_export.resolution=64",
+    "callbacks.mesh_export.coarse_resolution=32",
+    "chamfer_samples=20000",
+]
+
+
+def run_command(run_dir: Path, cache: Path, *overrides: str, **popen) -> subprocess.Popen:
+    env = dict(os.environ, SPARSECRAFT_CACHE=str(cache), PYTHONUNBUFFERED="1")
+    command = [sys.executable, "-m", "sparsecraft.run", *TINY, *overrides, f"hydra.run.dir={run_dir}"]
+    return subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen
+    )
+
+
+def finish(process: subprocess.Popen, timeout: float = 600) -> str:
+    output, _ = process.communicate(timeout=timeout)
+    assert process.returncode == 0, output[-4000:]
+    return output
+
+
+def scalars(run_dir: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of every logged event of ``tag``, over all event files of the run."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    return [(event.step, event.value) for event in events.Scalars(tag)]
+
+
+@pytest.mark.slow
+def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
+    run_dir = tmp_path / "run"
+    overrides = ("trainer.max_steps=300", "callbacks.progressive.sdf_levels.update_steps=20")
+    finish(run_command(run_dir, tmp_path / "cache", *overrides))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    losses = [value for _, value in scalars(run_dir, "train/loss")]
+    assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
+    assert metrics["global_step"] == 300
+    # The initial sphere scores an F-score at 2% of the radius of about 0.15 on this scene.
+    assert metrics["mesh/fscore_0.02"] > 0.35
+    assert metrics["mesh/overall"] < 0.04
+    assert metrics["test/psnr"] > 16.0
+    for name in ("mesh/mesh_world.ply", "mesh/mesh_scene.ply", "config.yaml", "checkpoints/last.ckpt"):
+        assert (run_dir / name).is_file(), name
+    assert len(list((run_dir / "renders").glob("*_pred.png"))) == 2
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):
+    run_dir = tmp_path / "run"
+    overrides = (
+        "trainer.max_steps=60",
+        "callbacks.checkpoint.every_n_train_steps=10",
+        "callbacks.progressive.sdf_levels.update_steps=10",
+        "test=false",
+    )
+    process = run_command(run_dir, tmp_path / "cache", *overrides, start_new_session=True)
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 400
+    while time.time() < deadline and process.poll() is None:
+        if checkpoint.exists():
+            import torch
+
+            try:
+                step = torch.load(checkpoint, map_location="cpu", weights_only=False)["global_step"]
+            except Exception:  # noqa: BLE001 - the file may be mid-rename; try again
+                step = 0
+            if step >= 20:
+                break
+        time.sleep(0.5)
+    assert process.poll() is None, "the run ended before it could be killed"
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not (run_dir / "metrics.json").exists()
+    output = finish(run_command(run_dir, tmp_path / "cache", *overrides))
+    assert "resuming from" in output
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["global_step"] == 60
+    # The schedules continued where they stopped: every logged level count, before and after the kill,
+    # is 1 + step // 10, up to the last step.
+    levels = scalars(run_dir, "train/active_levels")
+    assert levels and max(step for step, _ in levels) >= 50
+    assert all(value == min(1 + step // 10, 12) for step, value in levels)
+
+
+def test_bad_input_gives_one_line_error_and_nonzero_exit(tmp_path):
+    env = dict(os.environ, SPARSECRAFT_CACHE=str(tmp_path / "cache"))
+    command = [
+        sys.executable,
+        "-m",
+        "sparsecraft.run",
+        "+experiment=dtu_3view",
+        f"data.root={tmp_path / 'missing'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    ]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if "sparsecraft: error" in line]
+    assert len(lines) == 1 and "missing" in lines[0]
