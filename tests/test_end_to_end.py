@@ -67,6 +67,30 @@ def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
         assert (run_dir / name).is_file(), name
     assert len(list((run_dir / "renders").glob("*_pred.png"))) == 2
 
+    # The standalone export re-extracts the mesh of the checkpoint, in the world frame.
+    exported = tmp_path / "export" / "mesh.ply"
+    command = [
+        sys.executable,
+        "-m",
+        "sparsecraft.export",
+        str(run_dir),
+        "--resolution",
+        "48",
+        "--out",
+        str(exported),
+    ]
+    subprocess.run(command, check=True, timeout=300, capture_output=True)
+    import trimesh
+
+    world, trained = trimesh.load(exported), trimesh.load(run_dir / "mesh" / "mesh_world.ply")
+    assert abs(world.bounds - trained.bounds).max() < 0.1 * (trained.bounds[1] - trained.bounds[0]).max()
+
+    # The report turns the run folder into a table.
+    command = [sys.executable, "-m", "sparsecraft.report", str(tmp_path), "--out", str(tmp_path / "table")]
+    subprocess.run(command, check=True, timeout=120, capture_output=True)
+    assert "mesh/overall" in (tmp_path / "table.md").read_text()
+    assert len((tmp_path / "table.csv").read_text().splitlines()) == 2
+
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):

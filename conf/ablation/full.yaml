@@ -1,2 +1,10 @@
 # @package _global_
-# The full method: Taylor losses at q and p and the MVS diffuse-colour loss (system defaults).
+# The full method: L_tay(p) + L_tay(q) + L_col(p) (the system defaults).
+# Loss-ablation table of the paper (Table 4); weights ramp as in the full method.
+system:
+  losses:
+    taylor_q: {start_value: 0.001, end_value: 1.0}
+    taylor_p: {start_value: 0.001, end_value: 1.0}
+    mvs_colour: {start_value: 0.001, end_value: 0.5}
+    sdf_zero: {start_value: 0.0, end_value: 0.0}
+    normal: {start_value: 0.0, end_value: 0.0}

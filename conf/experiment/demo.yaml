@@ -7,7 +7,6 @@
 # a few hundred steps is too short for the learned background to separate from the object.
 defaults:
   - override /data: synthetic
-  - override /mvs: planesweep
 name: demo
 data:
   views: dtu_recon_set0
@@ -15,8 +14,8 @@ data:
   use_masks: true
   mask_background: 0.0
   scene_loader:
-    width: 200
-    height: 150
+    width: 160
+    height: 120
 model:
   num_samples_per_ray: 192
   background_samples: 16
@@ -35,20 +34,20 @@ system:
   eikonal_uniform_points: 512
   taylor_pairs: 512
   lr_schedule:
-    constant_steps: 500
+    constant_steps: 300
   rays:
     initial_rays: 256
     max_rays: 1024
-    target_samples: 6000
+    target_samples: 3500
 trainer:
-  max_steps: 1000
-  val_check_interval: 250
+  max_steps: 600
+  val_check_interval: 200
 callbacks:
   progressive:
-    sdf_levels: {update_steps: 60}
+    sdf_levels: {update_steps: 36}
     background_levels: null
   checkpoint:
     every_n_train_steps: 100
   mesh_export:
-    resolution: 192
-    coarse_resolution: 96
+    resolution: 160
+    coarse_resolution: 80

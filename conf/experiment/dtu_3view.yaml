@@ -4,7 +4,6 @@
 # python -m sparsecraft.run +experiment=dtu_3view data.root=/data/DTU/scan24
 defaults:
   - override /data: dtu
-  - override /mvs: planesweep
 name: dtu_3view
 data:
   views: dtu_recon_set0

@@ -4,7 +4,6 @@
 # python -m sparsecraft.run +experiment=dtu_nvs_9view data.root=/data/DTU/scan21   (1600x1200 images)
 defaults:
   - override /data: dtu
-  - override /mvs: planesweep
 name: dtu_nvs_9view
 data:
   views: dtu_nvs_9

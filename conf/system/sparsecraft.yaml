@@ -33,8 +33,19 @@ losses:
     start_value: 0.001
     end_value: 0.5
     end_step: ${trainer.max_steps}
-  sdf_zero: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.0}
-  normal: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.0}
+  # Direct-supervision baselines of the paper's ablation (off here; see conf/ablation/).
+  sdf_zero:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 0
+    start_value: 0.0
+    end_value: 0.0
+    end_step: ${trainer.max_steps}
+  normal:
+    _target_: sparsecraft.schedules.LinearSchedule
+    start_step: 0
+    start_value: 0.0
+    end_value: 0.0
+    end_step: ${trainer.max_steps}
 optimizer:
   _target_: sparsecraft.system.OptimizerSettings
   lr: 0.01

@@ -165,18 +165,26 @@ def train(cfg: DictConfig) -> dict:
     checkpoint = str(last) if cfg.resume and last.exists() else None
     if checkpoint:
         log.info("resuming from %s", checkpoint)
+    timings = {"time/setup_s": time.time() - started}
     if cfg.fit:
+        fit_started = time.time()
         trainer.fit(system, datamodule=datamodule, ckpt_path=checkpoint)
+        timings["time/fit_s"] = time.time() - fit_started
     metrics: dict = {"global_step": int(trainer.global_step)}
     if cfg.test:
+        test_started = time.time()
         trainer.test(system, datamodule=datamodule, verbose=False)
         metrics.update(system.test_summary())
+        timings["time/test_s"] = time.time() - test_started
     exporter = callbacks.get("mesh_export")
     if cfg.export_mesh and exporter is not None:
+        mesh_started = time.time()
         if exporter.scene_mesh is None:
             exporter.export(system, datamodule.train_scene)
         metrics.update(mesh_metrics(exporter.scene_mesh, datamodule, cfg.chamfer_samples))
         metrics["mesh/path"] = str(exporter.world_path) if exporter.world_path else "none"
+        timings["time/mesh_metrics_s"] = time.time() - mesh_started
+    metrics.update(timings)
     metrics["time/total_s"] = time.time() - started
     write_json_atomic(output_dir / "metrics.json", metrics)
     print_summary(metrics, output_dir)

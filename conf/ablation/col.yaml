@@ -1,0 +1,10 @@
+# @package _global_
+# L_col(p) alone.
+# Loss-ablation table of the paper (Table 4); weights ramp as in the full method.
+system:
+  losses:
+    taylor_q: {start_value: 0.0, end_value: 0.0}
+    taylor_p: {start_value: 0.0, end_value: 0.0}
+    mvs_colour: {start_value: 0.001, end_value: 0.5}
+    sdf_zero: {start_value: 0.0, end_value: 0.0}
+    normal: {start_value: 0.0, end_value: 0.0}
