@@ -16,3 +16,6 @@ callbacks:
     resolution: 48
     coarse_resolution: 32
 chamfer_samples: 5000
+# Tiny images give few stereo points; the guard against too few is still exercised by tests.
+mvs:
+  min_points: 100

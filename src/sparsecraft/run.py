@@ -80,7 +80,8 @@ def build(cfg: DictConfig):
 
     from sparsecraft.callbacks import AtomicCheckpointIO
 
-    mvs_settings = instantiate_node(cfg.mvs, "mvs") if cfg.get("mvs") else None
+    # mvs=none leaves the group empty (a preset may still add keys to it): no cues then.
+    mvs_settings = instantiate_node(cfg.mvs, "mvs") if cfg.get("mvs") and "_target_" in cfg.mvs else None
     datamodule = instantiate_node(cfg.data, "data", cues=mvs_settings)
     model = instantiate_node(cfg.model, "model")
     system = instantiate_node(cfg.system, "system", model=model)
@@ -193,10 +194,19 @@ def train(cfg: DictConfig) -> dict:
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")
 def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
     try:
         metrics = train(cfg)
     except SparseCraftError as error:
-        print(f"sparsecraft: error: {error}".replace("\n", " "), file=sys.stderr)
+        message = f"sparsecraft: error: {error}".replace("\n", " ")
+        print(message, file=sys.stderr)
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            # One failed job of a sweep is recorded in its folder; the other jobs still run.
+            output_dir = Path(HydraConfig.get().runtime.output_dir)
+            write_text_atomic(output_dir / "error.txt", message + "\n")
+            return None
         sys.exit(2)
     return metrics.get("test/psnr")
 
