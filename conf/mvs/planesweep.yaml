@@ -1,20 +1,14 @@
 # Our learning-free plane-sweep stereo in torch (CPU or GPU): the default where COLMAP has no CUDA.
+# Every field of sparsecraft.mvs.planesweep.PlaneSweepConfig can be set here; the rest keep the
+# dataclass defaults (tuned on the synthetic scenes and DTU scan 24).
 _target_: sparsecraft.mvs.planesweep.PlaneSweepConfig
 backend: planesweep
 min_points: 1000
 cache_dir: ${paths.cache_dir}/mvs
-num_sources: 2
-num_depths: null
-depth_step_px: 1.0
-max_depths: 384
-window: 7
-top_k: 2
-min_ncc: 0.5
-min_texture_std: 0.01
-max_reproj_px: 1.0
-max_relative_depth: 0.01
-min_consistent: 1
 radius: ${model.radius}
+num_sources: 2
+window: 7
+min_ncc: 0.5
 use_masks: false
-refine_iterations: 2
 device: null
+num_threads: null

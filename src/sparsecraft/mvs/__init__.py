@@ -1,1 +1,27 @@
-"""mvs"""
+"""Multi-view-stereo cues: oriented, coloured point clouds in the scene frame from a few posed views.
+
+Backends: ``planesweep`` (built-in learning-free stereo in torch, CPU or GPU), ``colmap_sparse`` (pycolmap
+known-pose SIFT triangulation), ``colmap_dense`` (COLMAP PatchMatch + fusion, CUDA builds of pycolmap only)
+and ``file`` (a user's PLY). Entry point: :func:`extract_cues`.
+"""
+
+from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
+from sparsecraft.mvs.cues import BACKEND_CONFIGS, MVSConfig, MVSCues, extract_cues, make_config
+from sparsecraft.mvs.file_backend import FileConfig
+from sparsecraft.mvs.planesweep import PlaneSweepConfig
+from sparsecraft.mvs.ply import PlyCloud, read_ply, write_ply
+
+__all__ = [
+    "BACKEND_CONFIGS",
+    "ColmapDenseConfig",
+    "ColmapSparseConfig",
+    "FileConfig",
+    "MVSConfig",
+    "MVSCues",
+    "PlaneSweepConfig",
+    "PlyCloud",
+    "extract_cues",
+    "make_config",
+    "read_ply",
+    "write_ply",
+]

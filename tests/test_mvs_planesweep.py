@@ -1,0 +1,252 @@
+"""The planesweep backend: pure helpers against closed forms, the whole pipeline on analytically rendered
+planes (exact geometry), and the accuracy bounds of issue #4 on the built-in synthetic scene."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from sparsecraft.mvs import PlaneSweepConfig, extract_cues
+from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
+from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
+from sparsecraft.mvs.planesweep import box_filter, select_sources, sphere_depth_range
+from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid, similarity_matrix
+from sparsecraft.scene.scene import Scene
+
+
+# ------------------------------------------------------------------------------------ analytic scenes
+def plane_texture(points: torch.Tensor) -> torch.Tensor:
+    """A smooth, aperiodic intensity pattern (P,) in [0.1, 0.9] of 3D points (P, 3)."""
+    g = torch.Generator().manual_seed(7)
+    freqs = torch.randn(10, 3, generator=g, dtype=torch.float64) * 25.0
+    phases = torch.rand(10, generator=g, dtype=torch.float64) * 6.283
+    waves = torch.sin(points.to(torch.float64) @ freqs.T + phases).sum(-1) / math.sqrt(10)
+    return 0.5 + 0.4 * torch.tanh(waves)
+
+
+def render_plane_scene(normal, offset: float = 0.0, size=(160, 120), azimuths=(-8.0, 0.0, 8.0)) -> Scene:
+    """Cameras at distance 2.5 looking at the origin, seeing the plane n.x = offset textured by
+    ``plane_texture`` (grey, background black). World frame = scene frame scaled by 10 and shifted."""
+    width, height = size
+    normal = F.normalize(torch.as_tensor(normal, dtype=torch.float64), dim=0)
+    angles = torch.deg2rad(torch.tensor(azimuths, dtype=torch.float64))
+    eyes = torch.stack(
+        [2.5 * torch.sin(angles), -0.3 * torch.ones_like(angles), -2.5 * torch.cos(angles)], -1
+    )
+    scene_to_camera = look_at(eyes, torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, -1.0, 0.0]))
+    k = intrinsics_matrix(1.1 * width, 1.1 * width, width / 2, height / 2)
+    images = []
+    for view in range(len(eyes)):
+        pixels = pixel_grid(height, width, dtype=torch.float64).reshape(-1, 2)
+        rays_cam = torch.cat([pixels, torch.ones_like(pixels[:, :1])], -1) @ torch.linalg.inv(k).T
+        cam_to_scene = invert_rigid(scene_to_camera[view])
+        directions = rays_cam @ cam_to_scene[:3, :3].T
+        origin = cam_to_scene[:3, 3]
+        t = (offset - normal @ origin) / (directions @ normal)
+        points = origin + t[:, None] * directions
+        value = torch.where((t > 0) & (points.norm(dim=-1) < 1.0), plane_texture(points), 0.0)
+        images.append(value.reshape(height, width, 1).expand(height, width, 3).float())
+    scene_to_world = similarity_matrix(10.0, translation=[1.0, 2.0, 3.0])
+    world_to_camera = scene_to_camera.clone()
+    world_to_camera[:, :3, :] *= 10.0  # (scale * [R | t]) @ world_to_scene is rigid
+    world_to_camera = world_to_camera @ torch.linalg.inv(scene_to_world)
+    return Scene(
+        images=torch.stack(images),
+        intrinsics=k.expand(len(eyes), 3, 3).clone(),
+        world_to_camera=world_to_camera,
+        scene_to_world=scene_to_world,
+        names=[f"{i}.png" for i in range(len(eyes))],
+        name="plane",
+    )
+
+
+# ----------------------------------------------------------------------------------------- helpers
+def test_box_filter_matches_brute_force():
+    image = torch.rand(2, 9, 11)
+    filtered = box_filter(image, 3)
+    for b, r, c in [(0, 4, 5), (1, 0, 0), (1, 8, 10), (0, 0, 6)]:
+        patch = image[b, max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2]
+        assert filtered[b, r, c] == pytest.approx(float(patch.mean()), abs=1e-6)
+
+
+def test_sphere_depth_range_matches_ray_marching():
+    eye = torch.tensor([[0.3, -0.2, -2.5]], dtype=torch.float64)
+    scene_to_camera = look_at(eye, torch.zeros(3), torch.tensor([0.0, -1.0, 0.0]))[0]
+    k = intrinsics_matrix(60.0, 60.0, 20.0, 15.0)
+    near, far, hit = sphere_depth_range(k, scene_to_camera, 30, 40, radius=1.0)
+    # March each ray finely and read where it is inside the sphere (z-depths in camera coordinates).
+    pixels = pixel_grid(30, 40, dtype=torch.float64).reshape(-1, 2)
+    rays = torch.cat([pixels, torch.ones_like(pixels[:, :1])], -1) @ torch.linalg.inv(k).T  # z = 1
+    depths = torch.linspace(0.5, 4.5, 8001, dtype=torch.float64)
+    cam_to_scene = invert_rigid(scene_to_camera)
+    points = (rays[:, None] * depths[None, :, None]) @ cam_to_scene[:3, :3].T + cam_to_scene[:3, 3]
+    inside = points.norm(dim=-1) <= 1.0
+    brute_hit = inside.any(1)
+    assert torch.equal(brute_hit, hit.reshape(-1)) or (brute_hit ^ hit.reshape(-1)).sum() <= 2
+    both = brute_hit & hit.reshape(-1)
+    first = depths[inside.float().argmax(1)]
+    last = depths[inside.shape[1] - 1 - inside.flip(1).float().argmax(1)]
+    assert torch.allclose(near.reshape(-1)[both], first[both], atol=2e-3)
+    assert torch.allclose(far.reshape(-1)[both], last[both], atol=2e-3)
+
+
+def test_select_sources_picks_angular_neighbours():
+    angles = torch.deg2rad(torch.tensor([0.0, 10.0, 25.0, 60.0, 61.0]))
+    centres = torch.stack([torch.cos(angles), torch.sin(angles), torch.zeros_like(angles)], -1) * 3.0
+    sources = select_sources(centres, 2)
+    assert sources[0] == [1, 2]
+    assert sources[3] == [4, 2]
+    assert sources[2] == [1, 0]
+
+
+def test_normals_from_depth_of_a_plane_are_exact():
+    k = intrinsics_matrix(80.0, 80.0, 32.0, 24.0)
+    normal = F.normalize(torch.tensor([0.3, -0.2, -1.0], dtype=torch.float64), dim=0)
+    pixels = pixel_grid(48, 64, dtype=torch.float64)
+    rays = torch.cat([pixels, torch.ones_like(pixels[..., :1])], -1) @ torch.linalg.inv(k).T
+    depth = (-2.0 / (rays @ normal)).float()  # plane n.X = -2 in camera coordinates (n faces the camera)
+    valid = torch.ones_like(depth, dtype=torch.bool)
+    camera_to_scene = invert_rigid(
+        look_at(torch.tensor([[1.0, 2.0, -3.0]]), torch.zeros(3), torch.tensor([0, -1.0, 0]))[0]
+    )
+    normals, ok = normals_from_depth(depth, valid, k, camera_to_scene.float(), step=2)
+    expected = (camera_to_scene[:3, :3] @ normal).float()
+    assert ok[4:-4, 4:-4].all()
+    error = torch.rad2deg(torch.arccos((normals[ok] @ expected).clamp(-1, 1)))
+    assert error.max() < 0.1
+    smoothed = smooth_depth(depth, valid, 2, 0.01)
+    # A plane's inverse depth is affine in the pixels, its depth nearly so: the window mean barely moves it.
+    assert torch.allclose(smoothed[3:-3, 3:-3], depth[3:-3, 3:-3], rtol=1e-3)
+    jump = depth.clone()
+    jump[:, 32:] += 0.5  # an occlusion edge: smoothing must not blend across it
+    smoothed = smooth_depth(jump, valid, 2, 0.01)
+    assert (smoothed[3:-3, 30:34] - jump[3:-3, 30:34]).abs().max() < 0.01  # blending would move it ~0.2
+
+
+def test_voxel_merge_is_the_weighted_mean_per_voxel():
+    points = torch.tensor([[0.01, 0.01, 0.01], [0.02, 0.03, 0.04], [0.51, 0.0, 0.0]])
+    normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    colours = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.5, 0.5, 0.5]])
+    weights = torch.tensor([1.0, 3.0, 2.0])
+    merged, merged_normals, merged_colours, total = voxel_merge(points, normals, colours, weights, 0.1)
+    order = torch.argsort(merged[:, 0])
+    assert torch.allclose(merged[order[0]], (points[0] + 3 * points[1]) / 4)
+    assert torch.allclose(merged_colours[order[0]], torch.tensor([0.25, 0.0, 0.75]))
+    assert torch.allclose(merged_normals[order[0]], F.normalize(torch.tensor([0.0, 3.0, 1.0]), dim=0))
+    assert torch.allclose(total[order], torch.tensor([4.0, 2.0]))
+
+
+def test_fusion_keeps_agreeing_pixels_and_drops_a_contradicted_one():
+    scene = render_plane_scene([0.0, 0.0, -1.0], size=(48, 36), azimuths=(-5.0, 5.0))
+    scene_to_camera = scene.scene_to_camera.float()
+    depth, valid = [], []
+    for view in range(2):
+        pixels = pixel_grid(36, 48, dtype=torch.float64)
+        rays = (
+            torch.cat([pixels, torch.ones_like(pixels[..., :1])], -1)
+            @ torch.linalg.inv(scene.intrinsics[view]).T
+        )
+        cam_to_scene = invert_rigid(scene.scene_to_camera[view])
+        # Plane z = 0 of the scene frame: solve for the camera z-depth of each pixel's ray.
+        directions = rays @ cam_to_scene[:3, :3].T
+        depth.append((-cam_to_scene[2, 3] / directions[..., 2]).float())
+        valid.append(torch.ones(36, 48, dtype=torch.bool))
+    depth, valid = torch.stack(depth), torch.stack(valid)
+    depth[0, 18, 24] *= 1.05  # a wrong estimate the other view contradicts
+    normals = torch.zeros(2, 36, 48, 3)
+    normals[..., 2] = -1.0
+    fused = fuse_depth_maps(
+        depth, valid, normals, valid, scene.images, scene.intrinsics, scene_to_camera, voxel_size=0.0
+    )
+    assert fused["points"][:, 2].abs().max() < 1e-3  # every kept point lies on the plane
+    wrong = backproject_depth(depth[0], scene.intrinsics[0], invert_rigid(scene_to_camera[0]))[18, 24]
+    assert (fused["points"] - wrong).norm(dim=-1).min() > 0.01  # the contradicted pixel is gone
+    assert len(fused["points"]) > 0.5 * valid.sum()
+
+
+@pytest.mark.parametrize("normal", [[0.0, 0.0, -1.0], [0.6, 0.0, -0.8], [0.0, -0.5, -0.866]])
+def test_planesweep_recovers_analytic_planes(normal):
+    scene = render_plane_scene(normal)
+    cues = extract_cues(scene, None, PlaneSweepConfig(min_points=500, num_threads=1))
+    unit = F.normalize(torch.tensor(normal), dim=0)
+    distance = (cues.points @ unit).abs()
+    assert len(cues) > 5000
+    assert distance.median() < 0.002 and distance.quantile(0.9) < 0.006
+    angle = torch.rad2deg(torch.arccos((cues.normals @ unit).abs().clamp(max=1.0)))
+    assert angle.median() < 3.0
+    # Normals face the cameras.
+    towards = scene.camera_centres_scene.float().mean(0) - cues.points
+    assert ((cues.normals * towards).sum(-1) < 0).float().mean() < 0.01
+    colour_error = (cues.colours[:, 0] - plane_texture(cues.points.double()).float()).abs()
+    assert colour_error.mean() < 0.03 and colour_error.quantile(0.9) < 0.06
+
+
+# ---------------------------------------------------------------------------- synthetic scene (#4)
+@pytest.fixture(scope="module")
+def primitives_scene(tmp_path_factory):
+    from sparsecraft.scene.synthetic import make_synthetic_scene
+
+    cache = tmp_path_factory.getbasetemp() / "synthetic-cache"
+    return make_synthetic_scene("primitives", views=[23, 24, 33], width=400, height=300, cache_dir=cache)
+
+
+def surface_metrics(scene, cues) -> dict:
+    """Distances to the exact surface, normal errors against the SDF gradient, and colour errors against
+    the shaded images and the albedo at the nearest surface point, in the views where it is visible."""
+    gt = scene.ground_truth
+    points = cues.points.double().requires_grad_(True)
+    sdf = gt.sdf(points)
+    (gradient,) = torch.autograd.grad(sdf.sum(), points)
+    sdf, gradient = sdf.detach(), F.normalize(gradient, dim=-1)
+    angle = torch.rad2deg(torch.arccos((gradient * cues.normals.double()).sum(-1).clamp(-1, 1)))
+    surface = points.detach() - sdf[:, None] * gradient  # nearest surface point (first order)
+    shaded_sum = torch.zeros(len(surface), 3, dtype=torch.float64)
+    albedo_sum = torch.zeros_like(shaded_sum)
+    count = torch.zeros(len(surface), dtype=torch.float64)
+    from sparsecraft.scene.cameras import project
+
+    pixels, depth = project(surface, scene.intrinsics, scene.scene_to_camera)
+    for view in range(scene.num_views):
+        col = pixels[view, :, 0].floor().long().clamp(0, scene.width - 1)
+        row = pixels[view, :, 1].floor().long().clamp(0, scene.height - 1)
+        gt_depth = gt.depth[view][row, col].double()
+        seen = (gt_depth > 0) & ((depth[view] - gt_depth).abs() < 0.01)
+        shaded_sum += seen[:, None] * scene.images[view][row, col].double()
+        albedo_sum += seen[:, None] * gt.albedo[view][row, col].double()
+        count += seen
+    seen = count > 0
+    shaded = shaded_sum[seen] / count[seen, None]
+    albedo = albedo_sum[seen] / count[seen, None]
+    colours = cues.colours.double()[seen]
+    return {
+        "count": len(cues),
+        "median": float(sdf.abs().median()),
+        "p90": float(sdf.abs().quantile(0.9)),
+        "normal_median": float(angle.median()),
+        "colour_vs_shaded": float((colours - shaded).abs().mean()),
+        "colour_vs_albedo": float((colours - albedo).abs().mean()),
+        "shading_gap": float((shaded - albedo).abs().mean()),
+    }
+
+
+def test_planesweep_on_the_synthetic_scene(primitives_scene):
+    start = time.perf_counter()
+    cues = extract_cues(primitives_scene, None, PlaneSweepConfig(num_threads=1))
+    seconds = time.perf_counter() - start
+    metrics = surface_metrics(primitives_scene, cues)
+    print(f"\nplanesweep primitives 3 views 400x300: {seconds:.1f} s, {metrics}, timings {cues.info}")
+    assert metrics["count"] >= 20_000
+    assert metrics["median"] <= 0.005
+    assert metrics["p90"] <= 0.02
+    assert metrics["normal_median"] <= 15.0
+    # The images are shaded (ambient + Lambert + highlight), so a colour read from them cannot equal the
+    # albedo: the colour must match the shaded appearance, and differ from the albedo by no more than the
+    # shading itself does (plus a small margin).
+    assert metrics["colour_vs_shaded"] <= 0.05
+    assert metrics["colour_vs_albedo"] <= metrics["shading_gap"] + 0.02
+    assert cues.points.dtype == torch.float32 and cues.points.norm(dim=-1).max() <= 1.0
+    assert torch.allclose(cues.normals.norm(dim=-1), torch.ones(len(cues)), atol=1e-4)
