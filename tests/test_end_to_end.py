@@ -10,20 +10,24 @@ from pathlib import Path
 
 import pytest
 
-# A small but complete configuration: 9 views of the synthetic scene at 64x48, no MVS cues.
+# A small but complete configuration: the full method on 9 views of the synthetic scene at 80x60.
 TINY = [
     "+experiment=demo",
-    "ablation=none",
     "data.views=9",
     "data.max_test_views=2",
-    "data.scene_loader.width=64",
-    "data.scene_loader.height=48",
+    "data.scene_loader.width=80",
+    "data.scene_loader.height=60",
+    "mvs.min_points=200",
     "model.num_samples_per_ray=128",
-    "system.rays.target_samples=3000",
+    "model.sdf_field.n_levels=8",
+    "model.sdf_field.finest_resolution=256",
+    "system.rays.target_samples=1500",
+    "system.rays.max_rays=256",
+    "system.eikonal_uniform_points=256",
     "logger=tensorboard",
     "callbacks.mesh_export.resolution=64",
     "callbacks.mesh_export.coarse_resolution=32",
-    "chamfer_samples=20000",
+    "chamfer_samples=10000",
 ]
 
 
@@ -53,16 +57,18 @@ def scalars(run_dir: Path, tag: str) -> list[tuple[int, float]]:
 @pytest.mark.slow
 def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
     run_dir = tmp_path / "run"
-    overrides = ("trainer.max_steps=300", "callbacks.progressive.sdf_levels.update_steps=20")
+    overrides = ("trainer.max_steps=250", "callbacks.progressive.sdf_levels.update_steps=20")
     finish(run_command(run_dir, tmp_path / "cache", *overrides))
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    losses = [value for _, value in scalars(run_dir, "train/loss")]
-    assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
-    assert metrics["global_step"] == 300
-    # The initial sphere scores an F-score at 2% of the radius of about 0.15 on this scene.
-    assert metrics["mesh/fscore_0.02"] > 0.35
-    assert metrics["mesh/overall"] < 0.04
-    assert metrics["test/psnr"] > 16.0
+    # The photometric term falls (the total rises with the Taylor weights' ramp 0.001 -> 1).
+    rgb = [value for _, value in scalars(run_dir, "train/rgb")]
+    assert sum(rgb[-5:]) / 5 < 0.75 * sum(rgb[:5]) / 5
+    assert metrics["global_step"] == 250
+    # The initial sphere scores Chamfer ~0.044 and F-score(2% of the radius) ~0.11 on this scene;
+    # a calibration run of this test gave 0.0295, 0.35 and a test PSNR of 20.1 dB.
+    assert metrics["mesh/overall"] < 0.036
+    assert metrics["mesh/fscore_0.02"] > 0.25
+    assert metrics["test/psnr"] > 18.0
     for name in ("mesh/mesh_world.ply", "mesh/mesh_scene.ply", "config.yaml", "checkpoints/last.ckpt"):
         assert (run_dir / name).is_file(), name
     assert len(list((run_dir / "renders").glob("*_pred.png"))) == 2

@@ -12,7 +12,6 @@ from torch.nn.utils import parametrize
 
 import sparsecraft.fields as fields_package
 from sparsecraft.errors import ConfigError
-from sparsecraft.fields.mlp import fibonacci_directions
 from sparsecraft.fields import (
     MLP,
     BackgroundField,
@@ -22,6 +21,7 @@ from sparsecraft.fields import (
     spherical_harmonics,
     trunc_exp,
 )
+from sparsecraft.fields.mlp import fibonacci_directions
 
 SMALL_GRID = dict(n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4,
                   finest_resolution=32)  # fmt: skip
@@ -163,7 +163,12 @@ def test_sphere_init_wide_relu_limit_is_the_sphere_sdf():
     torch.manual_seed(3)
     radius = 2.0
     field = SDFField(
-        radius=radius, hidden_dim=4096, activation="relu", weight_norm=False, sphere_init_mode="random", **SMALL_GRID
+        radius=radius,
+        hidden_dim=4096,
+        activation="relu",
+        weight_norm=False,
+        sphere_init_mode="random",
+        **SMALL_GRID,
     )
     generator = torch.Generator().manual_seed(3)
     points = (torch.rand(2000, 3, generator=generator) * 2 - 1) * radius
@@ -201,7 +206,12 @@ def test_random_sphere_init_starts_as_a_rough_sphere():
 def test_sphere_init_weights_follow_the_recipe():
     torch.manual_seed(5)
     mlp = MLP(
-        3 + 64, 13, hidden_dim=64, n_hidden_layers=2, activation="softplus", sphere_init=0.5,
+        3 + 64,
+        13,
+        hidden_dim=64,
+        n_hidden_layers=2,
+        activation="softplus",
+        sphere_init=0.5,
         sphere_init_mode="random",
     )
     first, hidden, last = mlp.layers[0], mlp.layers[2], mlp.layers[4]
@@ -341,7 +351,9 @@ def test_sphere_init_exports_a_sphere_of_half_the_radius(radius):
     from sparsecraft.export.mesh import extract_mesh
 
     torch.manual_seed(3)
-    field = SDFField(radius=radius, n_levels=8, log2_hashmap_size=14, base_resolution=8, finest_resolution=128)
+    field = SDFField(
+        radius=radius, n_levels=8, log2_hashmap_size=14, base_resolution=8, finest_resolution=128
+    )
     with torch.no_grad():
         mesh = extract_mesh(field.sdf, radius, resolution=96, coarse_resolution=48)
     distances = np.linalg.norm(mesh.vertices, axis=1)

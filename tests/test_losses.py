@@ -84,7 +84,11 @@ def test_taylor_gradients_reach_sdf_parameters_and_not_the_cues():
     value = sdf(q_input)[:, 0]
     (grad_q,) = torch.autograd.grad(value.sum(), q_input, create_graph=True)
     total = losses.taylor_q_projection(value, grad_q, q, p) + losses.taylor_p_projection(value, normals, q, p)
-    total = total + losses.taylor_q_scalar(value, grad_q, q, p) + losses.taylor_p_scalar(value, grad_q, normals, q, p)
+    total = (
+        total
+        + losses.taylor_q_scalar(value, grad_q, q, p)
+        + losses.taylor_p_scalar(value, grad_q, normals, q, p)
+    )
     total.backward()
     assert sdf.weight.grad is not None and sdf.weight.grad.abs().sum() > 0
     assert not p.requires_grad and not normals.requires_grad and p.grad is None

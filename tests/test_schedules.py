@@ -24,8 +24,17 @@ def test_constant_then_exponential_reaches_final_factor():
 
 
 # method.md s3: DTU 3 views, 32 levels from 4 to 2048, one more level every 100 steps.
-EPS_TABLE = [(0, 1, 0.5), (500, 6, 0.183), (1000, 11, 0.0668), (1500, 16, 0.0244), (2000, 21, 0.0089),
-             (2500, 26, 0.0033), (3000, 31, 0.0012), (3100, 32, 0.00098), (4000, 32, 0.00098)]
+EPS_TABLE = [
+    (0, 1, 0.5),
+    (500, 6, 0.183),
+    (1000, 11, 0.0668),
+    (1500, 16, 0.0244),
+    (2000, 21, 0.0089),
+    (2500, 26, 0.0033),
+    (3000, 31, 0.0012),
+    (3100, 32, 0.00098),
+    (4000, 32, 0.00098),
+]
 
 
 @pytest.mark.parametrize("step,levels,eps", EPS_TABLE)
