@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,23 +18,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from sparsecraft.config import CONFIG_DIR, apply_debug_preset
 from sparsecraft.errors import CheckpointError, ConfigError, SparseCraftError
+from sparsecraft.scene.io import atomic_write_text
 
 log = logging.getLogger("sparsecraft")
 
 
 def write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(payload, stream, indent=2, sort_keys=True)
-    os.replace(temporary, path)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        stream.write(text)
-    os.replace(temporary, path)
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
 
 def check_resumable(output_dir: Path, resolved: dict) -> None:
@@ -154,7 +142,7 @@ def train(cfg: DictConfig) -> dict:
     resolved = OmegaConf.to_container(cfg, resolve=True)
     if cfg.resume and last.exists():
         check_resumable(output_dir, resolved)
-    write_text_atomic(output_dir / "config.yaml", OmegaConf.to_yaml(resolved))
+    atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(resolved))
     L.seed_everything(cfg.seed, workers=True)
     started = time.time()
     datamodule, system, trainer, callbacks = build(cfg)
@@ -205,7 +193,7 @@ def main(cfg: DictConfig) -> float | None:
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             # One failed job of a sweep is recorded in its folder; the other jobs still run.
             output_dir = Path(HydraConfig.get().runtime.output_dir)
-            write_text_atomic(output_dir / "error.txt", message + "\n")
+            atomic_write_text(output_dir / "error.txt", message + "\n")
             return None
         sys.exit(2)
     return metrics.get("test/psnr")

@@ -2,8 +2,22 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+
+from sparsecraft.fields.hash_grid import per_level_scale_from_resolutions as per_level_scale
+from sparsecraft.fields.hash_grid import (
+    progressive_active_levels,
+    progressive_fd_eps,
+)
+
+__all__ = [
+    "ConstantSchedule",
+    "ConstantThenExponentialLR",
+    "LinearSchedule",
+    "ProgressiveLevels",
+    "per_level_scale",
+    "progressive_fd_eps",
+]
 
 
 @dataclass(frozen=True)
@@ -63,19 +77,6 @@ class ProgressiveLevels:
     start_step: int = 0
 
     def __call__(self, step: int) -> int:
-        grown = max(step - self.start_step, 0) // max(self.update_steps, 1)
-        return int(min(self.start_level + grown, self.n_levels))
-
-
-def progressive_fd_eps(
-    active_levels: int, base_resolution: float, per_level_scale: float, radius: float
-) -> float:
-    """Finite-difference step: one cell of the finest active level, 2R / (base * s^(L-1)) (method.md s3)."""
-    return 2.0 * radius / (base_resolution * per_level_scale ** (active_levels - 1))
-
-
-def per_level_scale(base_resolution: float, finest_resolution: float, n_levels: int) -> float:
-    """Geometric growth factor between hash-grid levels, exp2(log2(finest / base) / (n_levels - 1))."""
-    if n_levels <= 1:
-        return 1.0
-    return 2.0 ** (math.log2(finest_resolution / base_resolution) / (n_levels - 1))
+        return progressive_active_levels(
+            step, self.start_level, self.start_step, update_steps=self.update_steps, n_levels=self.n_levels
+        )

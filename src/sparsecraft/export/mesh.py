@@ -3,8 +3,6 @@ atomically as PLY in the world frame."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +13,7 @@ import trimesh
 from skimage.measure import marching_cubes
 
 from sparsecraft.errors import SparseCraftError
+from sparsecraft.scene.io import atomic_write_bytes
 
 
 @dataclass
@@ -168,14 +167,4 @@ def write_mesh_atomic(mesh: Mesh, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     if mesh.is_empty:
         raise SparseCraftError(f"refusing to write an empty mesh to {path}: the SDF has no zero crossing")
-    data = mesh.to_trimesh().export(file_type="ply")
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
-    return path
+    return atomic_write_bytes(path, mesh.to_trimesh().export(file_type="ply"))
