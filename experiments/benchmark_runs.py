@@ -1,7 +1,7 @@
 """Run named configurations of ``sparsecraft.run`` one after another, measure them, print a table and
 write JSON. Each run is a subprocess under ``/usr/bin/time -v`` when available (peak RSS).
 
-    python experiments/benchmark_runs.py core       # issue benchmark: demo without MVS, 3 and 24 views
+    python experiments/benchmark_runs.py core       # the demo; the demo without MVS on 3 and on 24 views
     python experiments/benchmark_runs.py ablation   # (a) no MVS, (b) direct SDF + normal, (c) full method
 
 Results: ``experiments/results/<suite>.json`` and ``.md``; run folders under ``outputs/benchmarks/``.
@@ -22,6 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = {
     "core": {
+        "demo_full": ["+experiment=demo"],
         "demo_3view_no_mvs": ["+experiment=demo", "ablation=none"],
         "demo_24view_no_mvs": ["+experiment=demo", "ablation=none", "data.views=24"],
     },
