@@ -62,7 +62,14 @@ def mean_samples_per_step(run_dir: Path) -> float | None:
 
 def run_one(name: str, overrides: list[str], suite: str) -> dict:
     run_dir = ROOT / "outputs" / "benchmarks" / suite / name
-    command = [sys.executable, "-m", "sparsecraft.run", *overrides, f"hydra.run.dir={run_dir}", "resume=false"]
+    command = [
+        sys.executable,
+        "-m",
+        "sparsecraft.run",
+        *overrides,
+        f"hydra.run.dir={run_dir}",
+        "resume=false",
+    ]
     timer = ["/usr/bin/time", "-v"] if shutil.which("/usr/bin/time") else []
     started = time.time()
     result = subprocess.run(timer + command, capture_output=True, text=True, cwd=ROOT)
@@ -101,7 +108,9 @@ def markdown(rows: list[dict]) -> str:
 
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in SUITES:
-        print(f"usage: python experiments/benchmark_runs.py {{{'|'.join(SUITES)}}} [name ...]", file=sys.stderr)
+        print(
+            f"usage: python experiments/benchmark_runs.py {{{'|'.join(SUITES)}}} [name ...]", file=sys.stderr
+        )
         return 2
     suite = argv[0]
     chosen = argv[1:] or list(SUITES[suite])
