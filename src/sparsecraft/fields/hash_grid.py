@@ -93,7 +93,38 @@ def progressive_fd_eps(
     return float(2.0 * radius / (base_resolution * per_level_scale ** (active_levels - 1)))
 
 
-class HashGrid(nn.Module):
+class ProgressiveLevelState:
+    """The progressive level mask shared by the hash-grid backends (a mixin for an nn.Module with
+    ``n_levels`` and ``n_features_per_level``): ``active_levels`` is a checkpointed buffer, levels >= it
+    output zeros."""
+
+    def init_level_state(self, active_levels: int | None) -> None:
+        self.register_buffer("level_ids", torch.arange(self.n_levels), persistent=False)
+        # Saved in checkpoints so a resumed run keeps its progressive state.
+        self.register_buffer("active_levels", torch.tensor(self.n_levels, dtype=torch.int64))
+        self._n_active = self.n_levels
+        self.register_load_state_dict_post_hook(_refresh_active_level_count)
+        self.set_active_levels(self.n_levels if active_levels is None else active_levels)
+
+    @property
+    def n_active_levels(self) -> int:
+        return self._n_active
+
+    def set_active_levels(self, n: int) -> None:
+        """Enable levels [0, n); levels >= n output zeros. 0 <= n <= n_levels."""
+        n = int(n)
+        if not 0 <= n <= self.n_levels:
+            raise ConfigError(f"hash grid: active levels must be in [0, {self.n_levels}], got {n}")
+        self._n_active = n
+        self.active_levels.fill_(n)
+
+    def level_mask(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(L * F,) 0/1 mask of active output channels, level-major."""
+        active = (self.level_ids < self.active_levels).to(dtype)
+        return active.repeat_interleave(self.n_features_per_level)
+
+
+class HashGrid(ProgressiveLevelState, nn.Module):
     """tcnn-compatible multi-resolution hash encoding with a progressive level mask.
 
     forward(x: (P, 3) in [0, 1]^3) -> (P, n_levels * n_features_per_level), level-major.
@@ -171,29 +202,7 @@ class HashGrid(nn.Module):
             "level_sizes_tensor", torch.tensor(self.level_table_sizes, dtype=torch.int64), persistent=False
         )
         self.register_buffer("hash_primes", torch.tensor(HASH_PRIMES, dtype=torch.int64), persistent=False)
-        self.register_buffer("level_ids", torch.arange(self.n_levels), persistent=False)
-        # Saved in checkpoints so a resumed run keeps its progressive state.
-        self.register_buffer("active_levels", torch.tensor(self.n_levels, dtype=torch.int64))
-        self._n_active = self.n_levels
-        self.register_load_state_dict_post_hook(_refresh_active_level_count)
-        self.set_active_levels(self.n_levels if active_levels is None else active_levels)
-
-    @property
-    def n_active_levels(self) -> int:
-        return self._n_active
-
-    def set_active_levels(self, n: int) -> None:
-        """Enable levels [0, n); levels >= n output zeros. 0 <= n <= n_levels."""
-        n = int(n)
-        if not 0 <= n <= self.n_levels:
-            raise ConfigError(f"hash grid: active levels must be in [0, {self.n_levels}], got {n}")
-        self._n_active = n
-        self.active_levels.fill_(n)
-
-    def level_mask(self) -> torch.Tensor:
-        """(L * F,) 0/1 mask of active output channels, level-major."""
-        active = (self.level_ids < self.active_levels).to(self.table.dtype)
-        return active.repeat_interleave(self.n_features_per_level)
+        self.init_level_state(active_levels)
 
     def flat_params(self) -> torch.Tensor:
         """(n_entries * F,) copy of the table in tcnn's flat parameter layout (entry-major)."""
@@ -222,7 +231,7 @@ class HashGrid(nn.Module):
         # (F, L, P) -> (P, L, F) -> (P, L * F), level-major per point.
         encoded = features.permute(2, 1, 0).reshape(n_points, self.output_dim)
         if not self.skip_inactive_levels:
-            encoded = encoded * self.level_mask()
+            encoded = encoded * self.level_mask(self.table.dtype)
         return encoded
 
     def _encode_levels(self, x: torch.Tensor, n_levels: int) -> torch.Tensor:

@@ -16,6 +16,7 @@ from torch import nn
 from sparsecraft.errors import ConfigError
 from sparsecraft.fields.hash_grid import (
     HashGrid,
+    ProgressiveLevelState,
     grid_resolution,
     level_table_sizes,
     per_level_scale_from_resolutions,
@@ -37,7 +38,7 @@ def tcnn_available() -> bool:
     return import_tcnn() is not None
 
 
-class TcnnHashGrid(nn.Module):
+class TcnnHashGrid(ProgressiveLevelState, nn.Module):
     """tiny-cuda-nn ``HashGrid`` encoding with the progressive level mask of :class:`HashGrid`.
 
     forward(x: (P, 3) in [0, 1]^3, on CUDA) -> (P, n_levels * n_features_per_level), float32.
@@ -82,27 +83,7 @@ class TcnnHashGrid(nn.Module):
         }
         kwargs = {"seed": seed} if dtype is None else {"seed": seed, "dtype": dtype}
         self.encoding = tcnn.Encoding(3, config, **kwargs)
-        self.register_buffer("level_ids", torch.arange(self.n_levels), persistent=False)
-        self.register_buffer("active_levels", torch.tensor(self.n_levels, dtype=torch.int64))
-        self._n_active = self.n_levels
-        self.register_load_state_dict_post_hook(_refresh_active_level_count)
-        self.set_active_levels(self.n_levels if active_levels is None else active_levels)
-
-    @property
-    def n_active_levels(self) -> int:
-        return self._n_active
-
-    def set_active_levels(self, n: int) -> None:
-        n = int(n)
-        if not 0 <= n <= self.n_levels:
-            raise ConfigError(f"hash grid: active levels must be in [0, {self.n_levels}], got {n}")
-        self._n_active = n
-        self.active_levels.fill_(n)
-
-    def level_mask(self) -> torch.Tensor:
-        """(L * F,) 0/1 mask of active output channels, level-major."""
-        active = (self.level_ids < self.active_levels).to(torch.float32)
-        return active.repeat_interleave(self.n_features_per_level)
+        self.init_level_state(active_levels)
 
     def flat_params(self) -> torch.Tensor:
         """tcnn's flat parameter vector (entry-major, features innermost), the Parameter itself."""
@@ -112,11 +93,6 @@ class TcnnHashGrid(nn.Module):
         """x: (P, 3) in [0, 1]^3 -> (P, L * F) float32."""
         encoded = self.encoding(x.contiguous()).float()
         return encoded * self.level_mask()
-
-
-def _refresh_active_level_count(module: nn.Module, incompatible_keys: object) -> None:
-    del incompatible_keys
-    module._n_active = int(module.active_levels)
 
 
 def make_hash_grid(
