@@ -24,3 +24,9 @@ export_mesh: true
 # Resolution of the mesh used for Chamfer metrics on synthetic scenes (the exported mesh's own
 # resolution is callbacks.mesh_export.resolution).
 chamfer_samples: 100000
+evaluation:
+  # A folder with DTU's official evaluation files (stl###_total.ply, ObsMask###_10.mat, Plane###.mat):
+  # when set, the mesh is cleaned with the training masks and scored in millimetres (dtu/* metrics).
+  dtu_eval_dir: null
+  # Ray casting of the cleaning's ray-hit cull: auto (embree when installed) | embree | raster.
+  ray_backend: auto

@@ -1,7 +1,7 @@
 """Run named configurations of ``sparsecraft.run`` one after another, measure them, print a table and
 write JSON. Each run is a subprocess under ``/usr/bin/time -v`` when available (peak RSS).
 
-    python experiments/benchmark_runs.py core       # the demo; the demo without MVS on 3 and on 24 views
+    python experiments/benchmark_runs.py core       # the demo; without MVS on 3 and 24 views; demo_24view
     python experiments/benchmark_runs.py ablation   # (a) no MVS, (b) direct SDF + normal, (c) full method
 
 Results: ``experiments/results/<suite>.json`` and ``.md``; run folders under ``outputs/benchmarks/``.
@@ -25,6 +25,8 @@ SUITES = {
         "demo_full": ["+experiment=demo"],
         "demo_3view_no_mvs": ["+experiment=demo", "ablation=none"],
         "demo_24view_no_mvs": ["+experiment=demo", "ablation=none", "data.views=24"],
+        # The same 24 views with a schedule long enough for them (issue 3's dense-view targets).
+        "demo_24view": ["+experiment=demo_24view"],
     },
     "ablation": {
         "a_no_mvs": ["+experiment=demo", "ablation=none"],
@@ -95,6 +97,13 @@ def run_one(name: str, overrides: list[str], suite: str) -> dict:
     return row
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """A results file is replaced whole or not at all (an interrupted suite keeps the previous one)."""
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| run | " + " | ".join(label for _, label in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for row in rows:
@@ -120,8 +129,8 @@ def main(argv: list[str]) -> int:
     print(table)
     results = ROOT / "experiments" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    (results / f"{suite}.json").write_text(json.dumps({"machine": machine, "runs": rows}, indent=2))
-    (results / f"{suite}.md").write_text(f"Machine: {machine}\n\n{table}")
+    write_atomic(results / f"{suite}.json", json.dumps({"machine": machine, "runs": rows}, indent=2))
+    write_atomic(results / f"{suite}.md", f"Machine: {machine}\n\n{table}")
     return 0
 
 

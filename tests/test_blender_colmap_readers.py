@@ -466,3 +466,35 @@ def test_visual_hull_of_a_sphere():
     iou = mask_iou(rendered, masks)
     assert float(iou.min()) > 0.85
     assert float(mask_iou(masks[0], masks[0])) == 1.0 and float(mask_iou(masks[0], ~masks[0])) == 0.0
+
+
+def test_test_split_from_its_own_file_shares_the_training_frame(tmp_path):
+    """data.test_scene_loader (Blender's transforms_test.json): the test cameras are put in the training
+    scene's frame even when the split's own normalisation would differ."""
+    from functools import partial
+
+    from sparsecraft.data.datamodule import SceneDataModule
+
+    scene = synthetic_scene()
+    write_blender(scene.select([0, 1, 2]), tmp_path, split="train")
+    write_blender(scene.select([3, 4]), tmp_path, split="test")
+    datamodule = SceneDataModule(
+        scene_loader=partial(load_blender, split="train", normalisation="lookat"),
+        test_scene_loader=partial(load_blender, split="test", normalisation="cameras"),
+        root=str(tmp_path),
+        views="all",
+        max_test_views=None,
+    )
+    datamodule.setup("fit")
+    assert datamodule.test_scene.names == scene.names[3:]
+    torch.testing.assert_close(datamodule.test_scene.scene_to_world, datamodule.train_scene.scene_to_world)
+    # The same world cameras, so the test cameras sit where the training frame puts them.
+    own_frame = load_blender(tmp_path, split="test", normalisation="cameras")
+    assert not torch.allclose(own_frame.scene_to_world, datamodule.train_scene.scene_to_world)
+    torch.testing.assert_close(datamodule.test_scene.world_to_camera, own_frame.world_to_camera)
+    expected = scene.select([3, 4]).camera_centres_scene
+    ratio = datamodule.test_scene.camera_centres_scene.norm(dim=-1) / expected.norm(dim=-1)
+    relative = datamodule.train_scene.camera_centres_scene.norm(dim=-1) / scene.select(
+        [0, 1, 2]
+    ).camera_centres_scene.norm(dim=-1)
+    torch.testing.assert_close(ratio, relative[:2], atol=1e-6, rtol=0)

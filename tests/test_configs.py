@@ -16,6 +16,13 @@ def compose_with(overrides):
         return compose(config_name="config", overrides=overrides, return_hydra_config=True)
 
 
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONFIG_DIR / "ablation").glob("*.yaml")))
+def test_every_ablation_composes(name):
+    cfg = compose_with(["+experiment=demo", f"ablation={name}"])
+    OmegaConf.resolve(cfg.system)
+    OmegaConf.resolve(cfg.callbacks.progressive)
+
+
 def test_there_are_experiments():
     assert {"demo", "dtu_3view", "dtu_nvs_3view", "dtu_nvs_6view", "dtu_nvs_9view"} <= set(EXPERIMENTS)
 
@@ -60,3 +67,83 @@ def test_run_id_is_a_safe_folder_name():
     assert "/" not in name and ".." not in Path(name).parts
     long = run_id("x=" + "a" * 500)
     assert len(long) <= 120 and run_id("x=" + "a" * 499) != long
+
+
+def test_every_paper_experiment_exists_and_names_an_importable_loader():
+    import importlib
+
+    wanted = {"blendedmvs_3view", "tnt_24view", "blender_3view", "colmap_custom", "demo_24view"}
+    assert wanted <= set(EXPERIMENTS)
+    for name in EXPERIMENTS:
+        cfg = compose_with([f"+experiment={name}", "data.root=/tmp/nowhere"])
+        for node in (cfg.data.scene_loader, cfg.data.get("test_scene_loader")):
+            if node is None:
+                continue
+            module, _, attribute = node._target_.rpartition(".")
+            assert callable(getattr(importlib.import_module(module), attribute)), node._target_
+
+
+def test_custom_data_schedule_warms_up():
+    cfg = compose_with(["+experiment=tnt_24view", "data.root=x"])
+    assert cfg.trainer.max_steps == 30000 and cfg.data.views == 24
+    assert cfg.system.lr_schedule._target_.endswith("WarmupThenExponentialLR")
+    assert cfg.data.scene_loader.normalisation == "points"
+
+
+DTU_RECON_SCANS = [24, 37, 40, 55, 63, 65, 69, 83, 97, 105, 106, 110, 114, 118, 122]
+DTU_NVS_SCANS = [8, 21, 30, 31, 34, 38, 40, 41, 45, 55, 63, 82, 103, 110, 114]
+
+
+@pytest.mark.parametrize(
+    "table,experiment,sweeps",
+    [
+        (
+            "dtu_recon",
+            "dtu_3view",
+            {"data.scan": DTU_RECON_SCANS, "data.views": ["dtu_recon_set0", "dtu_recon_set1"]},
+        ),
+        ("dtu_nvs", "dtu_nvs_3view", {"data.scan": DTU_NVS_SCANS}),
+        (
+            "ablation_losses",
+            "dtu_3view",
+            {
+                "data.scan": DTU_RECON_SCANS,
+                "ablation": ["full", "tay_pq", "tay_p_col", "tay_p", "tay_q", "col", "no_progressive_none"],
+            },
+        ),
+        (
+            "ablation_progressive",
+            "dtu_3view",
+            {
+                "data.scan": DTU_RECON_SCANS,
+                "ablation": ["no_progressive_none", "no_progressive", "none", "full"],
+            },
+        ),
+        (
+            "ablation_taylor",
+            "dtu_3view",
+            {"data.scan": DTU_RECON_SCANS, "ablation": ["sdf_loss", "tay_p", "tay_p_normal", "tay_pq"]},
+        ),
+    ],
+)
+def test_table_configs_sweep_the_paper_lists(table, experiment, sweeps):
+    cfg = compose_with([f"+experiment={experiment}", f"+table={table}", "data.dataset_root=/data"])
+    params = cfg.hydra.sweeper.params
+    assert set(params) == set(sweeps)
+    for key, values in sweeps.items():
+        assert [v.strip() for v in str(params[key]).split(",")] == [str(v) for v in values]
+    assert f"table_{table}" in cfg.hydra.sweep.dir
+    for ablation in sweeps.get("ablation", []):
+        assert (CONFIG_DIR / "ablation" / f"{ablation}.yaml").is_file()
+
+
+@pytest.mark.parametrize("launcher,target", [("slurm", "submitit"), ("local_parallel", "joblib")])
+def test_launcher_configs_compose(launcher, target):
+    pytest.importorskip(
+        {
+            "slurm": "hydra_plugins.hydra_submitit_launcher",
+            "local_parallel": "hydra_plugins.hydra_joblib_launcher",
+        }[launcher]
+    )
+    cfg = compose_with(["+experiment=demo", f"hydra/launcher={launcher}"])
+    assert target in cfg.hydra.launcher._target_.lower()

@@ -287,3 +287,55 @@ def test_face_components_follow_shared_edges():
     mesh = trimesh.util.concatenate([a, b])
     labels = face_components(mesh.faces)
     assert len(np.unique(labels)) == 2 and np.bincount(labels).tolist() in ([80, 12], [12, 80])
+
+
+def test_run_scores_a_mesh_with_the_dtu_protocol(tmp_path):
+    """The run's DTU step: cleaning with the training masks in the scene frame, millimetres through the
+    scene's similarity, the scan number from the folder name, the cleaned mesh written."""
+    from types import SimpleNamespace
+
+    from sparsecraft.errors import ConfigError
+    from sparsecraft.export.mesh import Mesh
+    from sparsecraft.run import dtu_metrics, scan_number
+    from sparsecraft.scene.scene import Scene
+
+    mesh, part_of_face, masks, _, scene_to_camera = synthetic_cleaning_scene()
+    sphere_faces = mesh.faces[part_of_face == 0]
+    used = np.unique(sphere_faces)
+    remap = np.full(len(mesh.vertices), -1)
+    remap[used] = np.arange(len(used))
+    sphere = Mesh(mesh.vertices[used].astype(np.float32), remap[sphere_faces])
+    scale = 10.0  # mm per scene unit: the object sphere has a 5 mm radius around CENTRE_MM
+    scene_to_world = torch.eye(4, dtype=torch.float64)
+    scene_to_world[:3, :3] *= scale
+    scene_to_world[:3, 3] = torch.tensor(CENTRE_MM)
+    # Rigid world-frame extrinsics for which K @ scene_to_camera reproduces the scene-frame cameras.
+    world_to_camera = scene_to_camera.clone()
+    rotation, translation = scene_to_camera[:, :3, :3], scene_to_camera[:, :3, 3]
+    world_to_camera[:, :3, 3] = scale * translation - rotation @ scene_to_world[:3, 3]
+    scene = Scene(
+        images=torch.zeros(3, IMAGE_SIZE, IMAGE_SIZE, 3),
+        intrinsics=intrinsics_matrix(FOCAL, FOCAL, IMAGE_SIZE / 2, IMAGE_SIZE / 2).expand(3, 3, 3).clone(),
+        world_to_camera=world_to_camera,
+        scene_to_world=scene_to_world,
+        names=["a", "b", "c"],
+        masks=torch.from_numpy(masks > 0),
+    )
+    assert torch.allclose(scene.scene_to_camera, scene_to_camera, atol=1e-9)
+    gt_mm = sample_mesh_dtu(sphere.vertices * scale + CENTRE_MM, sphere.faces, 0.2)
+    eval_folder = write_eval_folder(tmp_path / "eval", radius_downsample(gt_mm, 0.2, seed=5))
+    datamodule = SimpleNamespace(train_scene=scene, scan=None, root=str(tmp_path / f"scan{SCAN}"))
+
+    metrics = dtu_metrics(sphere, datamodule, str(eval_folder), tmp_path / "run", "raster")
+    assert metrics["dtu/scan"] == SCAN
+    # The seen half is kept: it lies on the GT, while the unseen back half is missing from the prediction.
+    assert metrics["dtu/accuracy"] < 0.05
+    assert metrics["dtu/completeness"] > 10 * metrics["dtu/accuracy"]
+    assert 0 < metrics["dtu/clean_faces_out"] < len(sphere.faces)
+    cleaned = trimesh.load(tmp_path / "run" / "mesh" / "mesh_dtu_clean.ply", process=False)
+    assert len(cleaned.faces) == metrics["dtu/clean_faces_out"]
+    assert np.linalg.norm(cleaned.vertices - CENTRE_MM, axis=1).max() < scale * 0.5 * 1.01
+
+    assert scan_number(37, "/data/anything") == 37
+    with pytest.raises(ConfigError, match="data.scan"):
+        scan_number(None, "/data/dtu_bunny")

@@ -60,12 +60,13 @@ def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
     overrides = ("trainer.max_steps=250", "callbacks.progressive.sdf_levels.update_steps=20")
     finish(run_command(run_dir, tmp_path / "cache", *overrides))
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    # The photometric term falls (the total rises with the Taylor weights' ramp 0.001 -> 1).
+    # The photometric term falls (the total rises with the Taylor weights' ramp 0.001 -> 1); it is
+    # logged every 10 steps from 256 rays, so means of several values: 0.095 -> 0.064 in calibration.
     rgb = [value for _, value in scalars(run_dir, "train/rgb")]
-    assert sum(rgb[-5:]) / 5 < 0.75 * sum(rgb[:5]) / 5
+    assert sum(rgb[-10:]) / 10 < 0.8 * sum(rgb[:3]) / 3
     assert metrics["global_step"] == 250
     # The initial sphere scores Chamfer ~0.044 and F-score(2% of the radius) ~0.11 on this scene;
-    # a calibration run of this test gave 0.0295, 0.35 and a test PSNR of 20.1 dB.
+    # a calibration run of this test (with the demo's mask loss) gave 0.0278, 0.40 and 19.3 dB.
     assert metrics["mesh/overall"] < 0.036
     assert metrics["mesh/fscore_0.02"] > 0.25
     assert metrics["test/psnr"] > 18.0

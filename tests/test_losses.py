@@ -114,3 +114,15 @@ def test_eikonal_specular_colour_and_direct_terms():
     assert losses.normal_alignment(-unit, unit) == pytest.approx(2.0)
     assert losses.rgb_l1(colours, colours.flip(0)) > 0
     assert math.isclose(float(losses.rgb_l1(colours, colours)), 0.0)
+
+
+def test_mask_bce_is_the_binary_cross_entropy_and_penalises_opacity_outside_the_mask():
+    mask = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    exact = losses.mask_bce(mask.clone(), mask)
+    assert float(exact) == pytest.approx(-math.log(1 - 1e-3), abs=1e-6)  # the clamp's floor
+    opacity = torch.tensor([0.9, 0.6, 0.3, 0.05])
+    expected = -(math.log(0.9) + math.log(0.6) + math.log(0.7) + math.log(0.95)) / 4
+    assert float(losses.mask_bce(opacity, mask)) == pytest.approx(expected, rel=1e-6)
+    # A surface outside the mask (opacity 1 there) costs far more than empty space.
+    skirt = torch.tensor([1.0, 1.0, 1.0, 0.0])
+    assert float(losses.mask_bce(skirt, mask)) > 1.0 > float(exact) + 0.5

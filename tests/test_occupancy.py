@@ -72,6 +72,7 @@ def test_ema_max_update_semantics():
 def test_threshold_is_min_of_mean_and_occ_threshold():
     grid = OccupancyGrid(radius=1.0, resolution=4, occ_threshold=0.01)
     gen = torch.Generator().manual_seed(0)
+
     # 0.005 on the x > 0 half, 0.02 on the positive octant, 0 elsewhere: the mean (0.0044) is below
     # occ_threshold and becomes the threshold, so the whole x > 0 half is occupied.
     def values(points: torch.Tensor) -> torch.Tensor:

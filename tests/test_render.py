@@ -159,7 +159,12 @@ def test_march_rays_stratified_jitter():
 
     def offsets(seed: int) -> tuple[torch.Tensor, RaySamples]:
         samples = march_rays(
-            origins, directions, t_near, t_far, step, stratified=True,
+            origins,
+            directions,
+            t_near,
+            t_far,
+            step,
+            stratified=True,
             generator=torch.Generator().manual_seed(seed),
         )
         counts = samples.counts()
@@ -187,8 +192,9 @@ def test_march_rays_chunks_and_grid_filter_match_brute_force():
     dense = march_rays(origins, directions, t_near, t_far, step)
     for occupancy in (None, grid):
         whole = march_rays(origins, directions, t_near, t_far, step, occupancy_grid=occupancy)
-        chunked = march_rays(origins, directions, t_near, t_far, step, occupancy_grid=occupancy,
-                             chunk_samples=37)
+        chunked = march_rays(
+            origins, directions, t_near, t_far, step, occupancy_grid=occupancy, chunk_samples=37
+        )
         assert torch.equal(whole.ray_indices, chunked.ray_indices)
         assert torch.equal(whole.t_starts, chunked.t_starts)
         assert torch.equal(whole.t_ends, chunked.t_ends)
@@ -214,8 +220,9 @@ def test_march_background_uniform_in_disparity():
     origins = torch.zeros(n_rays, 3)
     t_start = 0.5 + 2.5 * torch.rand(n_rays, generator=generator)
     for stratified in (False, True):
-        samples = march_background(origins, origins, t_start, far, n_samples, stratified=stratified,
-                                   generator=generator)
+        samples = march_background(
+            origins, origins, t_start, far, n_samples, stratified=stratified, generator=generator
+        )
         assert torch.equal(samples.counts(), torch.full((n_rays,), n_samples))
         starts = samples.t_starts.view(n_rays, n_samples)
         ends = samples.t_ends.view(n_rays, n_samples)
@@ -286,8 +293,9 @@ def test_neus_alpha_on_a_plane_matches_closed_form(ratio):
         # T(t) = sigmoid(s f(t)) / sigmoid(s f(t_0)) (up to the 1e-5 stabiliser).
         ray = torch.zeros(len(sdf), dtype=torch.long)
         _, transmittance = transmittance_weights(alpha, ray, 1)
-        expected_t = torch.tensor([sigmoid(inv_s * sdf_at(t)) / sigmoid(inv_s * sdf_at(0.5))
-                                   for t in t_starts.tolist()])
+        expected_t = torch.tensor(
+            [sigmoid(inv_s * sdf_at(t)) / sigmoid(inv_s * sdf_at(0.5)) for t in t_starts.tolist()]
+        )
         assert torch.allclose(transmittance, expected_t, atol=2e-3)
 
 
@@ -315,8 +323,9 @@ def test_transmittance_is_monotone_and_weights_peak_at_the_surface(model):
     assert weights.sum().item() == pytest.approx(1.0, abs=1e-3)
     if model == "hfneus":
         # HF-NeuS: the transparency is sigmoid(s f) (normalised at the first sample) up to quadrature.
-        expected = torch.tensor([sigmoid(inv_s * sdf_at(t)) / sigmoid(inv_s * sdf_at(0.5))
-                                 for t in t_starts.tolist()])
+        expected = torch.tensor(
+            [sigmoid(inv_s * sdf_at(t)) / sigmoid(inv_s * sdf_at(0.5)) for t in t_starts.tolist()]
+        )
         assert torch.allclose(transmittance, expected, atol=1e-2)
 
 
@@ -412,8 +421,9 @@ def test_occupancy_skipping_matches_dense_rendering(colour_fn):
     grid = sphere_grid(step, inv_s, resolution=32)
     common = dict(radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]))
     dense = render_rays(origins, directions, sphere_sdf, colour_fn, torch.tensor(inv_s), **common)
-    skipped = render_rays(origins, directions, sphere_sdf, colour_fn, torch.tensor(inv_s),
-                          occupancy_grid=grid, **common)
+    skipped = render_rays(
+        origins, directions, sphere_sdf, colour_fn, torch.tensor(inv_s), occupancy_grid=grid, **common
+    )
     assert (dense["rgb"] - skipped["rgb"]).abs().max() < 1e-3
     assert dense["num_samples"] > 4 * skipped["num_samples"]
 
@@ -424,15 +434,17 @@ def test_occupancy_skipping_at_the_training_step_size():
     grid = sphere_grid(step, inv_s, resolution=64)
     common = dict(radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]))
     dense = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), **common)
-    skipped = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
-                          occupancy_grid=grid, **common)
+    skipped = render_rays(
+        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), occupancy_grid=grid, **common
+    )
     assert dense["num_samples"] > 6 * skipped["num_samples"]
     diff = (dense["rgb"] - skipped["rgb"]).abs().amax(dim=-1)
     on_sphere = dense["opacity"] > 0.5
     assert diff[on_sphere].max() < 1e-3
     # Rays off the sphere differ only by the 1e-5 alpha floor of each skipped sample.
-    n_skipped = (torch.bincount(dense["ray_indices"], minlength=256)
-                 - torch.bincount(skipped["ray_indices"], minlength=256))
+    n_skipped = torch.bincount(dense["ray_indices"], minlength=256) - torch.bincount(
+        skipped["ray_indices"], minlength=256
+    )
     assert (diff <= 1e-3 + 1.1e-5 * n_skipped).all()
     # The skipped samples carried almost no weight.
     t_near, t_far, _ = ray_aabb_intersect(origins, directions, 1.0)
@@ -446,8 +458,16 @@ def test_rendered_depth_and_normal_of_a_sphere(use_grid):
     step, inv_s = DIAGONAL_STEP, 2000.0
     origins, directions = camera_rays(16)
     grid = sphere_grid(step, inv_s, resolution=64) if use_grid else None
-    out = render_rays(origins, directions, sphere_sdf, constant_colour, torch.tensor(inv_s), radius=1.0,
-                      step_size=step, occupancy_grid=grid)
+    out = render_rays(
+        origins,
+        directions,
+        sphere_sdf,
+        constant_colour,
+        torch.tensor(inv_s),
+        radius=1.0,
+        step_size=step,
+        occupancy_grid=grid,
+    )
     t_hit, discriminant = sphere_entry(origins, directions)
     clear_hit = discriminant > 0.01  # grazing rays are only partly opaque
     missed = discriminant < -0.01
@@ -469,9 +489,20 @@ def test_background_compositing_closed_form():
 
     origins = torch.tensor([[0.0, 0.0, 3.0], [0.0, 3.0, 3.0], [0.0, 0.0, 0.0]])
     directions = F.normalize(torch.tensor([[0.0, 0.0, -1.0], [0.0, 1.0, 0.3], [1.0, 0.0, 0.0]]), dim=-1)
-    out = render_rays(origins, directions, sphere_sdf, constant_colour, torch.tensor(1000.0), radius=1.0,
-                      step_size=0.01, background_fn=background, background_samples=32, background_far=far,
-                      background_near=near, background_color=fill)
+    out = render_rays(
+        origins,
+        directions,
+        sphere_sdf,
+        constant_colour,
+        torch.tensor(1000.0),
+        radius=1.0,
+        step_size=0.01,
+        background_fn=background,
+        background_samples=32,
+        background_far=far,
+        background_near=near,
+        background_color=fill,
+    )
     _, t_exit, hit = ray_aabb_intersect(origins, directions, 1.0)
     assert hit.tolist() == [True, False, True]
     t_start = torch.where(hit, t_exit, torch.full_like(t_exit, near))
@@ -488,8 +519,16 @@ def test_background_compositing_closed_form():
     assert out["num_samples_background"] == 3 * 32
     assert out["num_samples"] == out["num_samples_foreground"] + 96
 
-    plain = render_rays(origins, directions, sphere_sdf, constant_colour, torch.tensor(1000.0), radius=1.0,
-                        step_size=0.01, background_color=fill)
+    plain = render_rays(
+        origins,
+        directions,
+        sphere_sdf,
+        constant_colour,
+        torch.tensor(1000.0),
+        radius=1.0,
+        step_size=0.01,
+        background_color=fill,
+    )
     assert torch.equal(plain["rgb"][1], fill)
 
 
@@ -507,9 +546,19 @@ def test_render_outputs_and_gradients():
 
     origins, directions = camera_rays(6)
     for model in ("neus", "hfneus"):
-        out = render_rays(origins, directions, sdf_fn, colour_fn, torch.tensor(200.0), radius=1.0,
-                          step_size=0.02, opacity_model=model, cos_anneal_ratio=0.5, stratified=True,
-                          generator=torch.Generator().manual_seed(0))
+        out = render_rays(
+            origins,
+            directions,
+            sdf_fn,
+            colour_fn,
+            torch.tensor(200.0),
+            radius=1.0,
+            step_size=0.02,
+            opacity_model=model,
+            cos_anneal_ratio=0.5,
+            stratified=True,
+            generator=torch.Generator().manual_seed(0),
+        )
         n = out["num_samples_foreground"]
         assert out["sample_gradients"].shape == (n, 3) and out["sample_specular"].shape == (n, 1)
         assert out["ray_indices"].shape == (n,) and out["num_samples"] == n
@@ -519,8 +568,16 @@ def test_render_outputs_and_gradients():
         assert radius.grad is not None and torch.isfinite(radius.grad) and radius.grad != 0
         assert tint.grad is not None and (tint.grad != 0).all()
     with pytest.raises(ConfigError, match="model.opacity"):
-        render_rays(origins, directions, sdf_fn, colour_fn, torch.tensor(200.0), radius=1.0, step_size=0.02,
-                    opacity_model="nope")
+        render_rays(
+            origins,
+            directions,
+            sdf_fn,
+            colour_fn,
+            torch.tensor(200.0),
+            radius=1.0,
+            step_size=0.02,
+            opacity_model="nope",
+        )
 
 
 def test_render_handles_rays_without_samples():
@@ -530,16 +587,28 @@ def test_render_handles_rays_without_samples():
     def failing_sdf(points):
         raise AssertionError("the field must not be called without samples")
 
-    out = render_rays(origins, directions, failing_sdf, constant_colour, torch.tensor(10.0), radius=1.0,
-                      step_size=0.01, background_color=torch.tensor([0.3, 0.3, 0.3]))
+    out = render_rays(
+        origins,
+        directions,
+        failing_sdf,
+        constant_colour,
+        torch.tensor(10.0),
+        radius=1.0,
+        step_size=0.01,
+        background_color=torch.tensor([0.3, 0.3, 0.3]),
+    )
     assert out["num_samples"] == 0 and torch.allclose(out["rgb"], torch.tensor([[0.3, 0.3, 0.3]]))
 
 
 def test_chunked_rendering_matches_unchunked():
     origins, directions = camera_rays(17)
     step, inv_s = 0.01, torch.tensor(300.0)
-    kwargs = dict(radius=1.0, step_size=step, background_color=torch.tensor([0.1, 0.2, 0.3]),
-                  background_fn=lambda p, d: (torch.full((p.shape[0],), 0.1), torch.sigmoid(p)))
+    kwargs = dict(
+        radius=1.0,
+        step_size=step,
+        background_color=torch.tensor([0.1, 0.2, 0.3]),
+        background_fn=lambda p, d: (torch.full((p.shape[0],), 0.1), torch.sigmoid(p)),
+    )
     full = render_rays(origins, directions, sphere_sdf, position_colour, inv_s, **kwargs)
     chunked = render_rays_chunked(origins, directions, sphere_sdf, position_colour, inv_s, chunk=50, **kwargs)
     for key in ("rgb", "opacity", "depth", "normal"):

@@ -4,6 +4,7 @@ from sparsecraft.schedules import (
     ConstantThenExponentialLR,
     LinearSchedule,
     ProgressiveLevels,
+    WarmupThenExponentialLR,
     per_level_scale,
     progressive_fd_eps,
 )
@@ -21,6 +22,15 @@ def test_constant_then_exponential_reaches_final_factor():
     assert lr(0) == 1.0 and lr(1999) == 1.0
     assert lr(3000) == pytest.approx(0.1**0.5)
     assert lr(4000) == pytest.approx(0.1) and lr(5000) == pytest.approx(0.1)
+
+
+def test_warmup_then_exponential_matches_the_custom_data_schedule():
+    # method.md s5, custom data: LinearLR 0.01 -> 1 over 1000 steps, then decay to 0.1 at 30,000.
+    lr = WarmupThenExponentialLR(warmup_steps=1000, max_steps=30000, start_factor=0.01, final_factor=0.1)
+    assert lr(0) == pytest.approx(0.01) and lr(500) == pytest.approx(0.505)
+    assert lr(1000) == 1.0
+    assert lr(15500) == pytest.approx(0.1**0.5)
+    assert lr(30000) == pytest.approx(0.1) and lr(40000) == pytest.approx(0.1)
 
 
 # method.md s3: DTU 3 views, 32 levels from 4 to 2048, one more level every 100 steps.

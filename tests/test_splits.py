@@ -81,3 +81,16 @@ def test_out_of_range_names_key_and_range():
 def test_invalid_specs_raise(spec):
     with pytest.raises(ViewSelectionError):
         splits.resolve_views(spec, 5)
+
+
+def test_scene_root_from_dataset_root_and_scan():
+    from pathlib import Path
+
+    from sparsecraft.data.datamodule import resolve_scene_root
+    from sparsecraft.errors import ConfigError
+
+    assert resolve_scene_root("/data/x", "/ignored", 5) == "/data/x"
+    assert Path(resolve_scene_root(None, "/data/DTU", 24)) == Path("/data/DTU/scan24")
+    assert resolve_scene_root(None, None, 24) is None  # synthetic scenes need no folder
+    with pytest.raises(ConfigError, match="data.scan"):
+        resolve_scene_root(None, "/data/DTU", None)

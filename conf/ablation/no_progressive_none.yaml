@@ -4,7 +4,8 @@ defaults:
   - override /mvs: none
 callbacks:
   progressive:
-    sdf_levels: {start_level: ${model.sdf_field.n_levels}}
+    sdf_levels:
+      start_level: ${model.sdf_field.n_levels}
 system:
   losses:
     taylor_q: {start_value: 0.0, end_value: 0.0}

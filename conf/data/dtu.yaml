@@ -8,5 +8,6 @@ scene_loader:
   _partial_: true
   cameras_file: cameras_sphere.npz
   load_masks: true
-root: ???
+# data.root=DIR, or data.dataset_root=DIR data.scan=N for DIR/scanN.
+root: null
 max_test_views: null

@@ -31,6 +31,9 @@ model:
     ema_decay: 0.6
 system:
   random_background: false
+  losses:
+    # Masked training: the opacity must follow the mask, or dark skirts grow on the black background.
+    mask: {value: 0.1}
   eikonal_uniform_points: 512
   taylor_pairs: 512
   lr_schedule:

@@ -33,6 +33,8 @@ losses:
     start_value: 0.001
     end_value: 0.5
     end_step: ${trainer.max_steps}
+  # Opacity vs object mask (BCE), used only with data.use_masks (the official DTU setup has no masks).
+  mask: {_target_: sparsecraft.schedules.ConstantSchedule, value: 0.0}
   # Direct-supervision baselines of the paper's ablation (off here; see conf/ablation/).
   sdf_zero:
     _target_: sparsecraft.schedules.LinearSchedule

@@ -31,6 +31,18 @@ def specular_regulariser(specular_logits: torch.Tensor) -> torch.Tensor:
     return specular_logits.abs().mean()
 
 
+def mask_bce(opacity: torch.Tensor, mask: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Binary cross-entropy between the foreground opacity (R,) and the object mask (R,) in {0, 1}.
+
+    Only with masks (data.use_masks): without it, a dark surface outside the mask reproduces a black
+    background as well as empty space does, and the geometry grows skirts there. The clamp keeps the
+    log finite for fully transparent or opaque rays."""
+    # Written out rather than F.binary_cross_entropy, which refuses to run under CUDA autocast.
+    opacity = opacity.clamp(eps, 1.0 - eps)
+    mask = mask.to(opacity.dtype)
+    return -(mask * torch.log(opacity) + (1.0 - mask) * torch.log1p(-opacity)).mean()
+
+
 def taylor_q_scalar(
     sdf_q: torch.Tensor, grad_q: torch.Tensor, q: torch.Tensor, p: torch.Tensor
 ) -> torch.Tensor:

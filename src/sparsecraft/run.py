@@ -117,6 +117,53 @@ def mesh_metrics(scene_mesh, datamodule, samples: int) -> dict[str, float]:
     return {f"mesh/{key}": float(value) for key, value in scores.items()}
 
 
+def scan_number(scan, root) -> int:
+    """The DTU scan of a run: ``data.scan``, else the ``scan<N>`` in the data folder's name."""
+    import re
+
+    if scan is not None:
+        return int(scan)
+    found = re.search(r"scan(\d+)", Path(str(root or "")).name)
+    if found is None:
+        raise ConfigError(
+            f"evaluation.dtu_eval_dir is set but the scan number is unknown: set data.scan "
+            f"(the folder name {root!r} holds no 'scan<N>')"
+        )
+    return int(found.group(1))
+
+
+def dtu_metrics(scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend: str) -> dict:
+    """The DTU protocol on the exported mesh: SparseNeuS cleaning with the training views' masks, the
+    cleaned mesh written to ``mesh/mesh_dtu_clean.ply`` (millimetres), then DTUeval-python's Chamfer
+    against the official files in ``eval_dir``. Returns ``dtu/*`` scores."""
+    from sparsecraft.eval.dtu import clean_dtu_mesh, evaluate_dtu
+    from sparsecraft.export.mesh import Mesh, write_mesh_atomic
+
+    train = datamodule.train_scene
+    if train.masks is None:
+        raise ConfigError("evaluation.dtu_eval_dir needs the object masks of the training views (mask/)")
+    scan = scan_number(datamodule.scan, datamodule.root)
+    projections = (train.intrinsics @ train.scene_to_camera[:, :3, :]).double().numpy()
+    cleaned = clean_dtu_mesh(
+        scene_mesh.vertices,
+        scene_mesh.faces,
+        [mask.numpy() for mask in train.masks],
+        projections,
+        train.scene_to_world.double().numpy(),
+        backend=backend,
+    )
+    if len(cleaned.faces):
+        write_mesh_atomic(
+            Mesh(cleaned.vertices.astype("float32"), cleaned.faces),
+            output_dir / "mesh" / "mesh_dtu_clean.ply",
+        )
+    scores = evaluate_dtu((cleaned.vertices, cleaned.faces), scan, eval_dir)
+    metrics = {f"dtu/{key}": float(value) for key, value in scores.items()}
+    metrics.update({f"dtu/clean_{key}": int(value) for key, value in cleaned.stats.items()})
+    metrics["dtu/scan"] = scan
+    return metrics
+
+
 def print_summary(metrics: dict, output_dir: Path) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -172,6 +219,17 @@ def train(cfg: DictConfig) -> dict:
             exporter.export(system, datamodule.train_scene)
         metrics.update(mesh_metrics(exporter.scene_mesh, datamodule, cfg.chamfer_samples))
         metrics["mesh/path"] = str(exporter.world_path) if exporter.world_path else "none"
+        evaluation = cfg.get("evaluation") or {}
+        if evaluation.get("dtu_eval_dir"):
+            metrics.update(
+                dtu_metrics(
+                    exporter.scene_mesh,
+                    datamodule,
+                    evaluation.dtu_eval_dir,
+                    output_dir,
+                    evaluation.get("ray_backend", "auto"),
+                )
+            )
         timings["time/mesh_metrics_s"] = time.time() - mesh_started
     metrics.update(timings)
     metrics["time/total_s"] = time.time() - started

@@ -68,6 +68,23 @@ class ConstantThenExponentialLR:
 
 
 @dataclass(frozen=True)
+class WarmupThenExponentialLR:
+    """Learning-rate factor: linear from ``start_factor`` to 1 over ``warmup_steps``, then exponential
+    decay reaching ``final_factor`` at ``max_steps`` (the official custom-data LinearLR -> ExponentialLR
+    sequence). A callable object, so ``LambdaLR`` checkpoints it."""
+
+    warmup_steps: int
+    max_steps: int
+    start_factor: float = 0.01
+    final_factor: float = 0.1
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup_steps:
+            return self.start_factor + (1.0 - self.start_factor) * step / self.warmup_steps
+        return ConstantThenExponentialLR(self.warmup_steps, self.max_steps, self.final_factor)(step)
+
+
+@dataclass(frozen=True)
 class ProgressiveLevels:
     """Number of active hash-grid levels: start_level + (step - start_step) // update_steps, capped."""
 

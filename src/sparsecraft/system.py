@@ -14,7 +14,7 @@ from sparsecraft.eval.image_metrics import psnr as psnr_metric
 from sparsecraft.model import SparseCraftModel
 from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
 from sparsecraft.render.renderer import next_train_ray_count
-from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR
+from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR, WarmupThenExponentialLR
 
 TAYLOR_FORMS = ("scalar", "projection")
 
@@ -35,6 +35,7 @@ class LossWeights:
     mvs_colour: object = field(default_factory=_zero)
     sdf_zero: object = field(default_factory=_zero)
     normal: object = field(default_factory=_zero)
+    mask: object = field(default_factory=_zero)
 
     def at(self, step: int) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)(step)) for f in fields(self)}
@@ -69,7 +70,7 @@ class SparseCraftSystem(L.LightningModule):
         model: SparseCraftModel,
         losses: LossWeights,
         optimizer: OptimizerSettings,
-        lr_schedule: ConstantThenExponentialLR,
+        lr_schedule: ConstantThenExponentialLR | WarmupThenExponentialLR,
         rays: RayBudget,
         eikonal_uniform_points: int = 4096,
         taylor_form: str = "projection",
@@ -144,6 +145,13 @@ class SparseCraftSystem(L.LightningModule):
                 points = (torch.rand(self.eikonal_uniform_points, 3, device=self.device) * 2 - 1) * radius
                 gradients.append(self.model.geometry(points)[1])
             terms["eikonal"] = loss_terms.eikonal(torch.cat(gradients))
+        if weights["mask"] > 0:
+            if "mask" not in rays:
+                raise ConfigError(
+                    "system.losses.mask is > 0 but the training rays carry no mask: set data.use_masks=true "
+                    "(with a scene that has masks) or the mask weight to 0"
+                )
+            terms["mask"] = loss_terms.mask_bce(out["opacity"], rays["mask"])
         if weights["specular"] > 0 and out.get("sample_specular") is not None:
             terms["specular"] = loss_terms.specular_regulariser(out["sample_specular"])
         cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")

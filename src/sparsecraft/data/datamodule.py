@@ -4,6 +4,7 @@ the sampler, so no worker processes or host-to-device copies of images happen pe
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -13,6 +14,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from sparsecraft.data.rays import TrainRaySampler
+from sparsecraft.errors import ConfigError
 from sparsecraft.scene.scene import Scene
 from sparsecraft.scene.splits import evenly_spread, resolve_views, test_views
 
@@ -36,6 +38,18 @@ class _ViewIndices(Dataset):
 
     def __getitem__(self, index: int) -> torch.Tensor:
         return torch.tensor([index])
+
+
+def resolve_scene_root(root: str | None, dataset_root: str | None, scan: int | None) -> str | None:
+    """The scene folder: ``root`` when given, else ``<dataset_root>/scan<scan>`` (the layout of DTU and of
+    SparseCraft's released data, so that a sweep over ``data.scan`` needs no per-scan paths)."""
+    if root is not None:
+        return str(root)
+    if dataset_root is None:
+        return None  # a scene that needs no folder (synthetic); a scan number alone is only a label
+    if scan is None:
+        raise ConfigError("data.dataset_root is set but data.scan is not: give data.scan=N (or data.root)")
+    return str(Path(dataset_root) / f"scan{int(scan)}")
 
 
 class SceneDataModule(L.LightningDataModule):
@@ -67,10 +81,15 @@ class SceneDataModule(L.LightningDataModule):
         cue_output_dir: str | None = None,
         lpips_weights: str | None = None,
         seed: int = 0,
+        dataset_root: str | None = None,
+        scan: int | None = None,
+        test_scene_loader: Callable[..., Scene] | None = None,
     ) -> None:
         super().__init__()
         self.scene_loader = scene_loader
-        self.root = root
+        self.test_scene_loader = test_scene_loader
+        self.root = resolve_scene_root(root, dataset_root, scan)
+        self.scan = scan
         self.views = views
         self.test_view_spec = test_view_spec
         self.max_val_views = max_val_views
@@ -96,7 +115,24 @@ class SceneDataModule(L.LightningDataModule):
     def load_scene(self) -> Scene:
         if self.root is not None:
             return self.scene_loader(str(Path(self.root).expanduser()))
-        return self.scene_loader()
+        try:
+            return self.scene_loader()
+        except TypeError as error:
+            if "root" not in str(error):
+                raise
+            raise ConfigError(
+                "data.root is not set: give data.root=DIR, or data.dataset_root=DIR with data.scan=N"
+            ) from error
+
+    def load_test_split(self, train_scene: Scene) -> Scene:
+        """Test views from their own files (e.g. Blender's ``transforms_test.json``), put in the training
+        scene's frame: cameras are stored in the world frame, so sharing ``scene_to_world`` is enough."""
+        loaded = self.test_scene_loader(str(Path(self.root).expanduser()))
+        loaded = dataclasses.replace(loaded, scene_to_world=train_scene.scene_to_world.clone())
+        chosen = list(range(loaded.num_views))
+        if self.max_test_views is not None and len(chosen) > self.max_test_views:
+            chosen = evenly_spread(self.max_test_views, len(chosen))
+        return loaded.select(chosen).downscale(self.downscale)
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_scene is not None:
@@ -111,7 +147,12 @@ class SceneDataModule(L.LightningDataModule):
             held_out = [held_out[i] for i in evenly_spread(self.max_test_views, len(held_out))]
         self.full_scene = scene
         self.train_scene = scene.select(train_ids).downscale(self.downscale)
-        self.test_scene = scene.select(held_out).downscale(self.downscale) if held_out else self.train_scene
+        if self.test_scene_loader is not None:
+            self.test_scene = self.load_test_split(scene)
+        elif held_out:
+            self.test_scene = scene.select(held_out).downscale(self.downscale)
+        else:
+            self.test_scene = self.train_scene
         log.info("train %s", self.train_scene.summary())
         log.info("test views %s", [int(v) for v in self.test_scene.view_ids])
         self.ray_sampler = TrainRaySampler(

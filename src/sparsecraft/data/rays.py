@@ -44,7 +44,8 @@ class TrainRaySampler:
         return self
 
     def sample(self, num_rays: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Returns origins (R, 3), directions (R, 3), rgb (R, 3) and view (R,) for R = num_rays."""
+        """Returns origins (R, 3), directions (R, 3), rgb (R, 3) and view (R,) for R = num_rays, and with
+        ``use_masks`` the mask (R,) in {0, 1}."""
         n, h, w, _ = self.images.shape
         kwargs = {"device": self.device, "generator": generator}
         view = torch.randint(0, n, (num_rays,), **kwargs)
@@ -53,7 +54,9 @@ class TrainRaySampler:
         pixels = torch.stack([col.float() + 0.5, row.float() + 0.5], dim=-1)
         origins, directions = rays_from_pixels(pixels, self.intrinsics[view], self.camera_to_scene[view])
         rgb = self.images[view, row, col]
+        batch = {"origins": origins, "directions": directions, "rgb": rgb, "view": view}
         if self.use_masks:
-            inside = self.masks[view, row, col][:, None].float()
-            rgb = rgb * inside + self.mask_background * (1.0 - inside)
-        return {"origins": origins, "directions": directions, "rgb": rgb, "view": view}
+            inside = self.masks[view, row, col].float()
+            batch["rgb"] = rgb * inside[:, None] + self.mask_background * (1.0 - inside[:, None])
+            batch["mask"] = inside
+        return batch
