@@ -5,6 +5,7 @@
 # python -m sparsecraft.run +experiment=colmap_custom data.root=/data/my_scene data.views=6
 defaults:
   - override /data: colmap
+  - override /system/lr_schedule: warmup_exponential
 name: colmap_custom
 data:
   views: 3
@@ -12,13 +13,6 @@ data:
 trainer:
   max_steps: 30000
   val_check_interval: 2500
-system:
-  lr_schedule:
-    _target_: sparsecraft.schedules.WarmupThenExponentialLR
-    warmup_steps: 1000
-    max_steps: ${trainer.max_steps}
-    start_factor: 0.01
-    final_factor: 0.1
 callbacks:
   # 31 level steps end at ~78% of the run, as the DTU configs' 100 steps of 4000.
   progressive:

@@ -1,4 +1,8 @@
 # Losses, optimiser and ray budget of the official DTU 3-view configs (method.md s4, s5).
+defaults:
+  # The learning-rate schedule: constant_exponential (DTU) | warmup_exponential (custom data).
+  - lr_schedule: constant_exponential
+  - _self_
 _target_: sparsecraft.system.SparseCraftSystem
 taylor_form: projection
 taylor_pairs: 5000
@@ -56,11 +60,6 @@ optimizer:
   eps: 1.0e-15
   weight_decay: 0.01
   variance_weight_decay: 0.01
-lr_schedule:
-  _target_: sparsecraft.schedules.ConstantThenExponentialLR
-  constant_steps: 2000
-  max_steps: ${trainer.max_steps}
-  final_factor: 0.1
 rays:
   _target_: sparsecraft.system.RayBudget
   initial_rays: 256
