@@ -458,8 +458,9 @@ def dtu_nvs_table(found: list[RunInfo]) -> PaperTable:
         reasons += [r for r in lpips_reasons(at_views, nvs_value("lpips")) if r not in reasons]
         if at_views:
             scans = {run.scan for run in at_views if run.scan is not None}
-            text = f"{views} views: {runs_text(len(at_views))} on {len(scans)} of {len(paper.DTU_NVS_SCANS)} "
-            text += "protocol scans"
+            on_protocol = scans & set(paper.DTU_NVS_SCANS)
+            text = f"{views} views: {runs_text(len(at_views))} on {len(on_protocol)} of "
+            text += f"{len(paper.DTU_NVS_SCANS)} protocol scans"
             off_protocol = sorted(scans - set(paper.DTU_NVS_SCANS))
             if off_protocol:
                 text += f" (plus scans outside the protocol: {', '.join(map(str, off_protocol))})"
