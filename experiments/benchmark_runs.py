@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from sparsecraft.scene.io import atomic_write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = {
     "core": {
@@ -97,13 +99,6 @@ def run_one(name: str, overrides: list[str], suite: str) -> dict:
     return row
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """A results file is replaced whole or not at all (an interrupted suite keeps the previous one)."""
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
-
-
 def markdown(rows: list[dict]) -> str:
     lines = ["| run | " + " | ".join(label for _, label in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for row in rows:
@@ -129,8 +124,8 @@ def main(argv: list[str]) -> int:
     print(table)
     results = ROOT / "experiments" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    write_atomic(results / f"{suite}.json", json.dumps({"machine": machine, "runs": rows}, indent=2))
-    write_atomic(results / f"{suite}.md", f"Machine: {machine}\n\n{table}")
+    atomic_write_text(results / f"{suite}.json", json.dumps({"machine": machine, "runs": rows}, indent=2))
+    atomic_write_text(results / f"{suite}.md", f"Machine: {machine}\n\n{table}")
     return 0
 
 

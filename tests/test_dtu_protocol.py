@@ -298,6 +298,7 @@ def test_run_scores_a_mesh_with_the_dtu_protocol(tmp_path):
     from sparsecraft.export.mesh import Mesh
     from sparsecraft.run import dtu_metrics, scan_number
     from sparsecraft.scene.scene import Scene
+    from sparsecraft.scene.synthetic import world_extrinsics
 
     mesh, part_of_face, masks, _, scene_to_camera = synthetic_cleaning_scene()
     sphere_faces = mesh.faces[part_of_face == 0]
@@ -309,14 +310,10 @@ def test_run_scores_a_mesh_with_the_dtu_protocol(tmp_path):
     scene_to_world = torch.eye(4, dtype=torch.float64)
     scene_to_world[:3, :3] *= scale
     scene_to_world[:3, 3] = torch.tensor(CENTRE_MM)
-    # Rigid world-frame extrinsics for which K @ scene_to_camera reproduces the scene-frame cameras.
-    world_to_camera = scene_to_camera.clone()
-    rotation, translation = scene_to_camera[:, :3, :3], scene_to_camera[:, :3, 3]
-    world_to_camera[:, :3, 3] = scale * translation - rotation @ scene_to_world[:3, 3]
     scene = Scene(
         images=torch.zeros(3, IMAGE_SIZE, IMAGE_SIZE, 3),
         intrinsics=intrinsics_matrix(FOCAL, FOCAL, IMAGE_SIZE / 2, IMAGE_SIZE / 2).expand(3, 3, 3).clone(),
-        world_to_camera=world_to_camera,
+        world_to_camera=world_extrinsics(scene_to_camera, scene_to_world),
         scene_to_world=scene_to_world,
         names=["a", "b", "c"],
         masks=torch.from_numpy(masks > 0),

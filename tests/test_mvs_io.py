@@ -13,6 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from analytic_scenes import arc_eyes, render_analytic_scene
 from sparsecraft.errors import ConfigError, MVSError
 from sparsecraft.mvs import (
     ColmapDenseConfig,
@@ -25,8 +26,7 @@ from sparsecraft.mvs import (
     read_ply,
     write_ply,
 )
-from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid, similarity_matrix
-from sparsecraft.scene.scene import Scene
+from sparsecraft.scene.cameras import similarity_matrix
 
 SPHERE_RADIUS = 0.6
 
@@ -49,39 +49,17 @@ def rotation_z(degrees: float) -> torch.Tensor:
 def sphere_scene(size=(96, 72), azimuths=(-10.0, 0.0, 10.0), eyes=None, name="sphere", texture=(14.0, 1.5)):
     """Cameras at distance 2.5 around a textured sphere of radius 0.6 (unshaded: image = albedo, background
     black). The world frame is a similarity of the scene frame (scale 50, rotated, shifted)."""
-    width, height = size
-    if eyes is None:
-        angles = torch.deg2rad(torch.tensor(azimuths, dtype=torch.float64))
-        eyes = torch.stack(
-            [2.5 * torch.sin(angles), -0.4 * torch.ones_like(angles), -2.5 * torch.cos(angles)], -1
-        )
-    scene_to_camera = look_at(eyes, torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, -1.0, 0.0]))
-    k = intrinsics_matrix(1.2 * width, 1.2 * width, width / 2, height / 2)
-    images = []
-    for view in range(len(eyes)):
-        pixels = pixel_grid(height, width, dtype=torch.float64).reshape(-1, 2)
-        rays = torch.cat([pixels, torch.ones_like(pixels[:, :1])], -1) @ torch.linalg.inv(k).T
-        cam_to_scene = invert_rigid(scene_to_camera[view])
-        directions = F.normalize(rays @ cam_to_scene[:3, :3].T, dim=-1)
-        origin = cam_to_scene[:3, 3]
+
+    def shade(origin, directions):
         along = directions @ origin
         disc = along**2 - origin @ origin + SPHERE_RADIUS**2
         t = -along - disc.clamp_min(0).sqrt()
         points = origin + t[:, None] * directions
-        colour = torch.where((disc > 0)[:, None], sphere_albedo(points, *texture), 0.0)
-        images.append(colour.reshape(height, width, 3).float())
+        return torch.where((disc > 0)[:, None], sphere_albedo(points, *texture), 0.0)
+
+    eyes = arc_eyes(azimuths, height=-0.4) if eyes is None else eyes
     scene_to_world = similarity_matrix(50.0, rotation=rotation_z(30.0), translation=[10.0, -5.0, 200.0])
-    world_to_camera = scene_to_camera.clone()
-    world_to_camera[:, :3, :] *= 50.0
-    world_to_camera = world_to_camera @ torch.linalg.inv(scene_to_world)
-    return Scene(
-        images=torch.stack(images),
-        intrinsics=k.expand(len(eyes), 3, 3).clone(),
-        world_to_camera=world_to_camera,
-        scene_to_world=scene_to_world,
-        names=[f"{i:03d}.png" for i in range(len(eyes))],
-        name=name,
-    )
+    return render_analytic_scene(eyes, size, 1.2, shade, scene_to_world, name)
 
 
 def radial_error_deg(points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from analytic_scenes import arc_eyes, render_analytic_scene
 from sparsecraft.mvs import PlaneSweepConfig, extract_cues
 from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
 from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
@@ -31,37 +32,17 @@ def plane_texture(points: torch.Tensor) -> torch.Tensor:
 def render_plane_scene(normal, offset: float = 0.0, size=(160, 120), azimuths=(-8.0, 0.0, 8.0)) -> Scene:
     """Cameras at distance 2.5 looking at the origin, seeing the plane n.x = offset textured by
     ``plane_texture`` (grey, background black). World frame = scene frame scaled by 10 and shifted."""
-    width, height = size
     normal = F.normalize(torch.as_tensor(normal, dtype=torch.float64), dim=0)
-    angles = torch.deg2rad(torch.tensor(azimuths, dtype=torch.float64))
-    eyes = torch.stack(
-        [2.5 * torch.sin(angles), -0.3 * torch.ones_like(angles), -2.5 * torch.cos(angles)], -1
-    )
-    scene_to_camera = look_at(eyes, torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, -1.0, 0.0]))
-    k = intrinsics_matrix(1.1 * width, 1.1 * width, width / 2, height / 2)
-    images = []
-    for view in range(len(eyes)):
-        pixels = pixel_grid(height, width, dtype=torch.float64).reshape(-1, 2)
-        rays_cam = torch.cat([pixels, torch.ones_like(pixels[:, :1])], -1) @ torch.linalg.inv(k).T
-        cam_to_scene = invert_rigid(scene_to_camera[view])
-        directions = rays_cam @ cam_to_scene[:3, :3].T
-        origin = cam_to_scene[:3, 3]
+
+    def shade(origin, directions):
         t = (offset - normal @ origin) / (directions @ normal)
         points = origin + t[:, None] * directions
         value = torch.where((t > 0) & (points.norm(dim=-1) < 1.0), plane_texture(points), 0.0)
-        images.append(value.reshape(height, width, 1).expand(height, width, 3).float())
+        return value[:, None].expand(-1, 3)
+
     scene_to_world = similarity_matrix(10.0, translation=[1.0, 2.0, 3.0])
-    world_to_camera = scene_to_camera.clone()
-    world_to_camera[:, :3, :] *= 10.0  # (scale * [R | t]) @ world_to_scene is rigid
-    world_to_camera = world_to_camera @ torch.linalg.inv(scene_to_world)
-    return Scene(
-        images=torch.stack(images),
-        intrinsics=k.expand(len(eyes), 3, 3).clone(),
-        world_to_camera=world_to_camera,
-        scene_to_world=scene_to_world,
-        names=[f"{i}.png" for i in range(len(eyes))],
-        name="plane",
-    )
+    eyes = arc_eyes(azimuths, height=-0.3)
+    return render_analytic_scene(eyes, size, 1.1, shade, scene_to_world, "plane", name_format="{}.png")
 
 
 # ----------------------------------------------------------------------------------------- helpers

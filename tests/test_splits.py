@@ -94,3 +94,15 @@ def test_scene_root_from_dataset_root_and_scan():
     assert resolve_scene_root(None, None, 24) is None  # synthetic scenes need no folder
     with pytest.raises(ConfigError, match="data.scan"):
         resolve_scene_root(None, "/data/DTU", None)
+
+
+def test_a_scene_folder_loader_without_a_folder_names_the_keys():
+    from functools import partial
+
+    from sparsecraft.data.datamodule import SceneDataModule
+    from sparsecraft.errors import ConfigError
+    from sparsecraft.scene.dtu import load_dtu
+
+    datamodule = SceneDataModule(scene_loader=partial(load_dtu, cameras_file="cameras_sphere.npz"))
+    with pytest.raises(ConfigError, match="data.root is not set.*data.dataset_root"):
+        datamodule.load_scene()

@@ -5,6 +5,7 @@ the sampler, so no worker processes or host-to-device copies of images happen pe
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -115,14 +116,13 @@ class SceneDataModule(L.LightningDataModule):
     def load_scene(self) -> Scene:
         if self.root is not None:
             return self.scene_loader(str(Path(self.root).expanduser()))
-        try:
-            return self.scene_loader()
-        except TypeError as error:
-            if "root" not in str(error):
-                raise
+        # Asked of the loader's signature, so that a TypeError raised inside a loader stays what it is.
+        root_parameter = inspect.signature(self.scene_loader).parameters.get("root")
+        if root_parameter is not None and root_parameter.default is inspect.Parameter.empty:
             raise ConfigError(
                 "data.root is not set: give data.root=DIR, or data.dataset_root=DIR with data.scan=N"
-            ) from error
+            )
+        return self.scene_loader()
 
     def load_test_split(self, train_scene: Scene) -> Scene:
         """Test views from their own files (e.g. Blender's ``transforms_test.json``), put in the training
