@@ -1,7 +1,7 @@
 # sparsecraft: the primary config. Choose an experiment with +experiment=NAME (conf/experiment/).
 defaults:
   - data: synthetic
-  - mvs: planesweep
+  - mvs: patchmatch
   - model: sparsecraft
   - system: sparsecraft
   - trainer: auto

@@ -4,12 +4,13 @@ milliseconds."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
 
-from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid
+from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid, similarity_matrix
 from sparsecraft.scene.scene import Scene
 from sparsecraft.scene.synthetic import world_extrinsics
 
@@ -56,3 +57,47 @@ def render_analytic_scene(
         names=[name_format.format(i) for i in range(len(eyes))],
         name=name,
     )
+
+
+def plane_texture(points: torch.Tensor) -> torch.Tensor:
+    """A smooth, aperiodic intensity pattern (P,) in [0.1, 0.9] of 3D points (P, 3)."""
+    g = torch.Generator().manual_seed(7)
+    freqs = torch.randn(10, 3, generator=g, dtype=torch.float64) * 25.0
+    phases = torch.rand(10, generator=g, dtype=torch.float64) * 6.283
+    waves = torch.sin(points.to(torch.float64) @ freqs.T + phases).sum(-1) / math.sqrt(10)
+    return 0.5 + 0.4 * torch.tanh(waves)
+
+
+def render_plane_scene(normal, offset: float = 0.0, size=(160, 120), azimuths=(-8.0, 0.0, 8.0)) -> Scene:
+    """Cameras at distance 2.5 looking at the origin, seeing the plane n.x = offset textured by
+    ``plane_texture`` (grey, background black). World frame = scene frame scaled by 10 and shifted."""
+    normal = F.normalize(torch.as_tensor(normal, dtype=torch.float64), dim=0)
+
+    def shade(origin, directions):
+        t = (offset - normal @ origin) / (directions @ normal)
+        points = origin + t[:, None] * directions
+        value = torch.where((t > 0) & (points.norm(dim=-1) < 1.0), plane_texture(points), 0.0)
+        return value[:, None].expand(-1, 3)
+
+    scene_to_world = similarity_matrix(10.0, translation=[1.0, 2.0, 3.0])
+    eyes = arc_eyes(azimuths, height=-0.3)
+    return render_analytic_scene(eyes, size, 1.1, shade, scene_to_world, "plane", name_format="{}.png")
+
+
+def plane_cloud_errors(scene: Scene, cues, normal) -> dict:
+    """A cue cloud of ``render_plane_scene(normal)`` against the plane: distances (median, 90th
+    percentile), normal angles (median, degrees), the fraction of normals facing away from the cameras, and
+    the colour error against the texture (mean, 90th percentile)."""
+    unit = F.normalize(torch.tensor(normal, dtype=torch.float32), dim=0)
+    distance = (cues.points @ unit).abs()
+    angle = torch.rad2deg(torch.arccos((cues.normals @ unit).abs().clamp(max=1.0)))
+    towards = scene.camera_centres_scene.float().mean(0) - cues.points
+    colour_error = (cues.colours[:, 0] - plane_texture(cues.points.double()).float()).abs()
+    return {
+        "distance_median": float(distance.median()),
+        "distance_p90": float(distance.quantile(0.9)),
+        "normal_median_deg": float(angle.median()),
+        "facing_away": float(((cues.normals * towards).sum(-1) < 0).float().mean()),
+        "colour_mean": float(colour_error.mean()),
+        "colour_p90": float(colour_error.quantile(0.9)),
+    }

@@ -133,7 +133,7 @@ def test_make_config_from_mappings_and_names():
     cfg = make_config({"_target_": "ignored", "backend": "planesweep", "window": 9})
     assert isinstance(cfg, PlaneSweepConfig) and cfg.window == 9
     assert isinstance(make_config("colmap_sparse"), ColmapSparseConfig)
-    assert make_config(None).backend == "planesweep"
+    assert make_config(None).backend == "patchmatch"  # the default where COLMAP has no CUDA
     with pytest.raises(ConfigError, match="windw"):
         make_config({"backend": "planesweep", "windw": 9})
     with pytest.raises(ConfigError, match="nosuch"):
@@ -280,11 +280,11 @@ def test_points_outside_the_unit_sphere_are_dropped(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- COLMAP
-def test_colmap_dense_without_cuda_suggests_planesweep():
+def test_colmap_dense_without_cuda_suggests_patchmatch():
     pycolmap = pytest.importorskip("pycolmap")
     if pycolmap.has_cuda:
         pytest.skip("this pycolmap has CUDA: colmap_dense can run here")
-    with pytest.raises(MVSError, match="planesweep"):
+    with pytest.raises(MVSError, match="patchmatch"):
         extract_cues(sphere_scene(), None, ColmapDenseConfig())
 
 

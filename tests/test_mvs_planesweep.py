@@ -3,46 +3,18 @@ planes (exact geometry), and the accuracy bounds of issue #4 on the built-in syn
 
 from __future__ import annotations
 
-import math
 import time
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from analytic_scenes import arc_eyes, render_analytic_scene
+from analytic_scenes import plane_cloud_errors, render_plane_scene
 from sparsecraft.mvs import PlaneSweepConfig, extract_cues
 from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
 from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
 from sparsecraft.mvs.planesweep import box_filter, select_sources, sphere_depth_range
-from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid, similarity_matrix
-from sparsecraft.scene.scene import Scene
-
-
-# ------------------------------------------------------------------------------------ analytic scenes
-def plane_texture(points: torch.Tensor) -> torch.Tensor:
-    """A smooth, aperiodic intensity pattern (P,) in [0.1, 0.9] of 3D points (P, 3)."""
-    g = torch.Generator().manual_seed(7)
-    freqs = torch.randn(10, 3, generator=g, dtype=torch.float64) * 25.0
-    phases = torch.rand(10, generator=g, dtype=torch.float64) * 6.283
-    waves = torch.sin(points.to(torch.float64) @ freqs.T + phases).sum(-1) / math.sqrt(10)
-    return 0.5 + 0.4 * torch.tanh(waves)
-
-
-def render_plane_scene(normal, offset: float = 0.0, size=(160, 120), azimuths=(-8.0, 0.0, 8.0)) -> Scene:
-    """Cameras at distance 2.5 looking at the origin, seeing the plane n.x = offset textured by
-    ``plane_texture`` (grey, background black). World frame = scene frame scaled by 10 and shifted."""
-    normal = F.normalize(torch.as_tensor(normal, dtype=torch.float64), dim=0)
-
-    def shade(origin, directions):
-        t = (offset - normal @ origin) / (directions @ normal)
-        points = origin + t[:, None] * directions
-        value = torch.where((t > 0) & (points.norm(dim=-1) < 1.0), plane_texture(points), 0.0)
-        return value[:, None].expand(-1, 3)
-
-    scene_to_world = similarity_matrix(10.0, translation=[1.0, 2.0, 3.0])
-    eyes = arc_eyes(azimuths, height=-0.3)
-    return render_analytic_scene(eyes, size, 1.1, shade, scene_to_world, "plane", name_format="{}.png")
+from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -153,17 +125,12 @@ def test_fusion_keeps_agreeing_pixels_and_drops_a_contradicted_one():
 def test_planesweep_recovers_analytic_planes(normal):
     scene = render_plane_scene(normal)
     cues = extract_cues(scene, None, PlaneSweepConfig(min_points=500, num_threads=1))
-    unit = F.normalize(torch.tensor(normal), dim=0)
-    distance = (cues.points @ unit).abs()
+    errors = plane_cloud_errors(scene, cues, normal)
     assert len(cues) > 5000
-    assert distance.median() < 0.002 and distance.quantile(0.9) < 0.006
-    angle = torch.rad2deg(torch.arccos((cues.normals @ unit).abs().clamp(max=1.0)))
-    assert angle.median() < 3.0
-    # Normals face the cameras.
-    towards = scene.camera_centres_scene.float().mean(0) - cues.points
-    assert ((cues.normals * towards).sum(-1) < 0).float().mean() < 0.01
-    colour_error = (cues.colours[:, 0] - plane_texture(cues.points.double()).float()).abs()
-    assert colour_error.mean() < 0.03 and colour_error.quantile(0.9) < 0.06
+    assert errors["distance_median"] < 0.002 and errors["distance_p90"] < 0.006
+    assert errors["normal_median_deg"] < 3.0
+    assert errors["facing_away"] < 0.01
+    assert errors["colour_mean"] < 0.03 and errors["colour_p90"] < 0.06
 
 
 # ---------------------------------------------------------------------------- synthetic scene (#4)

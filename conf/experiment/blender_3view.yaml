@@ -5,7 +5,7 @@
 # background field. python -m sparsecraft.run +experiment=blender_3view data.root=/data/nerf_synthetic/lego
 defaults:
   - override /data: blender
-  - override /mvs: planesweep
+  - override /mvs: patchmatch
 name: blender_3view
 data:
   views: [26, 86, 2]

@@ -1,6 +1,7 @@
 """Multi-view-stereo cues: oriented, coloured point clouds in the scene frame from a few posed views.
 
-Backends: ``planesweep`` (built-in learning-free stereo in torch, CPU or GPU), ``colmap_sparse`` (pycolmap
+Backends: ``patchmatch`` (built-in learning-free PatchMatch stereo in torch, CPU or GPU; the default),
+``planesweep`` (built-in fronto-parallel sweep + slanted refinement), ``colmap_sparse`` (pycolmap
 known-pose SIFT triangulation), ``colmap_dense`` (COLMAP PatchMatch + fusion, CUDA builds of pycolmap only)
 and ``file`` (a user's PLY). Entry point: :func:`extract_cues`.
 """
@@ -8,6 +9,7 @@ and ``file`` (a user's PLY). Entry point: :func:`extract_cues`.
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
 from sparsecraft.mvs.cues import BACKEND_CONFIGS, MVSConfig, MVSCues, extract_cues, make_config
 from sparsecraft.mvs.file_backend import FileConfig
+from sparsecraft.mvs.patchmatch import PatchMatchConfig
 from sparsecraft.mvs.planesweep import PlaneSweepConfig
 from sparsecraft.mvs.ply import PlyCloud, read_ply, write_ply
 
@@ -18,6 +20,7 @@ __all__ = [
     "FileConfig",
     "MVSConfig",
     "MVSCues",
+    "PatchMatchConfig",
     "PlaneSweepConfig",
     "PlyCloud",
     "extract_cues",

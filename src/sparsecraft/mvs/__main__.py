@@ -5,7 +5,7 @@ Keys (``key=value`` tokens):
              ``colmap:<folder>`` (a COLMAP model in <folder>/sparse with images in <folder>/images)
   views      (or data.views) comma-separated view indices, a named split (``dtu_recon_set0``), a count N
              (N views spread evenly) or ``all``; default all views of the scene
-  mvs        backend: planesweep (default), colmap_sparse, colmap_dense, file
+  mvs        backend: patchmatch (default), planesweep, colmap_sparse, colmap_dense, file
   mvs.<key>  any field of the backend's config (``mvs.window=9``, ``mvs.path=cloud.ply``)
   data.width / data.height / data.seed (synthetic scenes), data.downscale (any scene)
   out        output folder (default ``outputs/mvs``); receives ``<backend>_<N>v.ply`` (world frame) and
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         options, overrides = parse_arguments(argv)
         if options.get("cache_dir"):
             overrides.setdefault("cache_dir", str(options["cache_dir"]))
-        cfg = make_config(str(options.get("mvs", "planesweep")), **overrides)
+        cfg = make_config(str(options.get("mvs", "patchmatch")), **overrides)
         scene, views = load_scene(options)
         cues = extract_cues(scene, views, cfg)
         out = Path(str(options.get("out", "outputs/mvs")))

@@ -72,7 +72,7 @@ def _import_pycolmap():
     try:
         import pycolmap
     except ImportError as error:
-        raise MVSError("colmap backends need pycolmap (pip install pycolmap); use mvs=planesweep") from error
+        raise MVSError("colmap backends need pycolmap (pip install pycolmap); use mvs=patchmatch") from error
     return pycolmap
 
 
@@ -202,7 +202,7 @@ def colmap_sparse(scene, cfg: ColmapSparseConfig) -> dict:
     if not xyz:
         raise MVSError(
             f"colmap_sparse: triangulation produced no points from views {scene.view_ids.tolist()} "
-            "(too few SIFT matches); try mvs=planesweep"
+            "(too few SIFT matches); try mvs=patchmatch"
         )
     points = torch.from_numpy(np.stack(xyz))
     seen = torch.from_numpy(np.stack(visibility))
@@ -252,7 +252,7 @@ def colmap_dense(scene, cfg: ColmapDenseConfig) -> dict:
     if not getattr(pycolmap, "has_cuda", False):
         raise MVSError(
             "colmap_dense needs a CUDA build of pycolmap (pycolmap.has_cuda is False: COLMAP's PatchMatch "
-            "stereo runs only on CUDA); use mvs=planesweep, the built-in CPU/GPU stereo, instead"
+            "stereo runs only on CUDA); use mvs=patchmatch, the built-in CPU/GPU stereo, instead"
         )
     with _workspace(cfg.workspace) as workspace:
         reconstruction, _, image_dir, _ = triangulate(scene, workspace, cfg)

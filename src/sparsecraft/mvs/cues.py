@@ -25,6 +25,7 @@ import torch
 from sparsecraft.errors import ConfigError, MVSError
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
 from sparsecraft.mvs.file_backend import FileConfig
+from sparsecraft.mvs.patchmatch import PatchMatchConfig
 from sparsecraft.mvs.planesweep import PlaneSweepConfig
 
 log = logging.getLogger(__name__)
@@ -33,12 +34,13 @@ log = logging.getLogger(__name__)
 CACHE_FORMAT = "mvs-cache-1"
 
 BACKEND_CONFIGS = {
+    "patchmatch": PatchMatchConfig,
     "planesweep": PlaneSweepConfig,
     "colmap_sparse": ColmapSparseConfig,
     "colmap_dense": ColmapDenseConfig,
     "file": FileConfig,
 }
-MVSConfig = PlaneSweepConfig | ColmapSparseConfig | ColmapDenseConfig | FileConfig
+MVSConfig = PatchMatchConfig | PlaneSweepConfig | ColmapSparseConfig | ColmapDenseConfig | FileConfig
 
 # Config fields that do not change the backend's output and so stay out of the cache key.
 _NOT_IN_KEY = {"cache_dir", "min_points", "device", "chunk", "tile_rows", "workspace", "num_threads"}
@@ -100,7 +102,7 @@ def transform_cloud(similarity: torch.Tensor, points: torch.Tensor, normals: tor
 # --------------------------------------------------------------------------------------------- config
 def make_config(cfg=None, **overrides) -> MVSConfig:
     """A backend config from a dataclass, a mapping with a ``backend`` key (e.g. a Hydra DictConfig),
-    a backend name, or None (the planesweep default). Unknown keys raise ConfigError naming them."""
+    a backend name, or None (the patchmatch default). Unknown keys raise ConfigError naming them."""
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
         return dataclasses.replace(cfg, **overrides) if overrides else cfg
     if cfg is None:
@@ -114,7 +116,7 @@ def make_config(cfg=None, **overrides) -> MVSConfig:
             f"mvs: expected a config dataclass, mapping or backend name, got {type(cfg).__name__}"
         )
     values.update(overrides)
-    backend = values.get("backend", "planesweep")
+    backend = values.get("backend", "patchmatch")
     if backend not in BACKEND_CONFIGS:
         raise ConfigError(f"mvs.backend: unknown backend {backend!r}; known: {', '.join(BACKEND_CONFIGS)}")
     config_type = BACKEND_CONFIGS[backend]
@@ -149,7 +151,7 @@ def extract_cues(scene, views: Sequence[int] | None = None, cfg=None, **override
         cached = load_cached(cache_path, key)
         if cached is not None:
             cues = MVSCues(**cached, backend=cfg.backend, view_ids=view_ids, from_cache=True)
-            return _check_count(cues, cfg)
+            return _check_count(cues, cfg, selected)
 
     start = time.perf_counter()
     result = run_backend(selected, cfg)
@@ -161,7 +163,7 @@ def extract_cues(scene, views: Sequence[int] | None = None, cfg=None, **override
     info.update({"seconds": round(elapsed, 3), "num_points": int(points.shape[0]), **dropped})
     cues = MVSCues(points, normals, colours, backend=cfg.backend, view_ids=view_ids, info=info)
     log.info("%s: %d points from views %s in %.1f s", cfg.backend, len(cues), view_ids, elapsed)
-    _check_count(cues, cfg)
+    _check_count(cues, cfg, selected)
     if cache_path is not None:
         save_cached(cache_path, key, cues)
     return cues
@@ -172,9 +174,11 @@ def run_backend(scene, cfg: MVSConfig) -> dict:
     returns points, normals, colours (M, 3) in the scene frame and an info dict."""
     from sparsecraft.mvs.colmap_backends import colmap_dense, colmap_sparse
     from sparsecraft.mvs.file_backend import cues_from_file
+    from sparsecraft.mvs.patchmatch import run_patchmatch
     from sparsecraft.mvs.planesweep import run_planesweep
 
     backends = {
+        PatchMatchConfig: run_patchmatch,
         PlaneSweepConfig: run_planesweep,
         ColmapSparseConfig: colmap_sparse,
         ColmapDenseConfig: colmap_dense,
@@ -226,13 +230,26 @@ def clean_cloud(points, normals, colours, radius: float = 1.0):
     )
 
 
-def _check_count(cues: MVSCues, cfg: MVSConfig) -> MVSCues:
+def baseline_angles(scene) -> list[tuple[int, int, float]]:
+    """(view id, view id, degrees) for every pair of views: the angle between their directions from the
+    scene centre, which is what makes stereo hard (25-40 degrees is wide, over 60 rarely matches)."""
+    directions = torch.nn.functional.normalize(scene.camera_centres_scene.to(torch.float64), dim=-1)
+    angles = torch.rad2deg(torch.arccos((directions @ directions.T).clamp(-1, 1)))
+    ids = [int(v) for v in scene.view_ids]
+    return [(ids[i], ids[j], float(angles[i, j])) for i in range(len(ids)) for j in range(i + 1, len(ids))]
+
+
+def _check_count(cues: MVSCues, cfg: MVSConfig, scene) -> MVSCues:
     if len(cues) < cfg.min_points:
         detail = ", ".join(f"{k}={v}" for k, v in cues.info.items() if k.startswith("dropped") and v)
+        pairs = sorted(baseline_angles(scene), key=lambda pair: pair[2])[:6]
+        angles = ", ".join(f"{a}-{b} {degrees:.0f} deg" for a, b, degrees in pairs)
         raise MVSError(
-            f"{cfg.backend}: only {len(cues)} points from views {cues.view_ids}, fewer than "
-            f"min_points={cfg.min_points}" + (f" ({detail})" if detail else "")
-            + "; try more views, another backend, or lower mvs.min_points"
+            f"{cfg.backend}: only {len(cues)} points from views {cues.view_ids} (angles between views: "
+            f"{angles}), fewer than mvs.min_points={cfg.min_points}" + (f" ({detail})" if detail else "")
+            + "; remedies: add views (stereo needs pairs under ~40 deg apart), mvs=patchmatch if another "
+            "backend ran, mvs=file mvs.path=<your cloud.ply>, a lower mvs.min_points, or mvs=none (no MVS "
+            "losses)"
         )  # fmt: skip
     return cues
 
@@ -240,7 +257,8 @@ def _check_count(cues: MVSCues, cfg: MVSConfig) -> MVSCues:
 # ---------------------------------------------------------------------------------------------- cache
 # The sources whose edits can change a cached cloud.
 _BACKEND_SOURCES = (
-    "cues.py", "planesweep.py", "fusion.py", "normals.py", "colmap_backends.py", "file_backend.py", "ply.py",
+    "cues.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py", "colmap_backends.py",
+    "file_backend.py", "ply.py",
 )  # fmt: skip
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -22,11 +23,47 @@ import torch.nn.functional as F
 from sparsecraft.errors import MVSError
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 
+# Windows whose weighted intensity variance is below this (intensities in [0, 1]) carry no texture to match.
+MIN_WINDOW_VARIANCE = 1e-5
+MIN_WINDOW_STD = MIN_WINDOW_VARIANCE**0.5
+
 
 @dataclass
-class PlaneSweepConfig:
-    """Settings of the ``planesweep`` backend (all fields but cache_dir, min_points, device, chunk,
-    tile_rows and num_threads, which do not change the cloud, key the cache).
+class DenseStereoConfig:
+    """Settings shared by the built-in dense stereo backends (``planesweep``, ``patchmatch``).
+
+    min_points: fewer points than this raise MVSError. cache_dir: the cue cache (None: no cache).
+    min_texture_std: reference windows whose intensity standard deviation is below this (intensities in
+        [0, 1]) are textureless and rejected.
+    max_reproj_px / max_relative_depth / min_consistent: geometric consistency of the fusion, a pixel's
+        point must be reproduced by at least ``min_consistent`` other views' depth maps within these
+        tolerances. voxel_size: duplicate-merging voxel in scene units; None uses half the median pixel
+        footprint.
+    radius: the object's bounding sphere in the scene frame. use_masks: restrict to the scene's masks.
+    device: torch device; None uses the scene images' device.
+    num_threads: torch CPU threads while the backend runs; None: torch's setting capped to the cores idle
+        right now (at least 1), because multi-threaded tensor operations stall badly on CPUs that other
+        busy processes share (measured: 120 s with 2 threads vs 19 s with 1 on a loaded 2-core machine).
+    """
+
+    min_points: int = 1000
+    cache_dir: str | None = None
+    min_texture_std: float = 0.005
+    max_reproj_px: float = 1.0
+    max_relative_depth: float = 0.01
+    min_consistent: int = 1
+    voxel_size: float | None = None
+    radius: float = 1.0
+    use_masks: bool = False
+    device: str | None = None
+    num_threads: int | None = None
+
+
+@dataclass
+class PlaneSweepConfig(DenseStereoConfig):
+    """Settings of the ``planesweep`` backend, beyond those of DenseStereoConfig (all fields but
+    cache_dir, min_points, device, chunk, tile_rows and num_threads, which do not change the cloud, key the
+    cache).
 
     num_sources: other views matched against each reference (the nearest by viewing angle).
     num_depths: plane hypotheses per reference; None picks them so neighbouring planes are about
@@ -34,30 +71,20 @@ class PlaneSweepConfig:
     sweep_max_size: images whose longer side exceeds this are swept at a reduced size (by the smallest
         integer factor that fits) and refined at full size; None sweeps at full size.
     window: side of the square ZNCC window (odd, pixels). top_k: sources averaged per pixel (the best ones).
-    min_ncc: aggregated ZNCC below this is rejected. min_texture_std: reference windows whose intensity
-        standard deviation is below this (intensities in [0, 1]) are rejected as textureless.
-    max_reproj_px / max_relative_depth / min_consistent: geometric consistency, a pixel's point must be
-        reproduced by at least ``min_consistent`` other views' depth maps within these tolerances.
+    min_ncc: aggregated ZNCC below this is rejected.
     normal_step: pixel offset of the central differences for depth-map normals; depth_smoothing: radius of
         the edge-aware depth smoothing applied before normals (not to the points).
-    voxel_size: duplicate-merging voxel in scene units; None uses half the median pixel footprint.
     coarse_min_ncc: fronto-parallel sweep scores below this are not refined.
     refine_iterations / refine_step_fraction / refine_window / refine_dilation: slanted-window refinement
         (PatchMatch-like, planes follow the current depth map's normals): the first iteration searches
         +-1 sweep step at refine_step_fraction spacing, later ones +-2 samples at half the previous spacing.
     sigma_colour: bilateral weighting of the refinement's ZNCC windows by intensity difference to the
         centre pixel (intensities in [0, 1]; None or 0: only the Gaussian spatial weight).
-    radius: the object's bounding sphere in the scene frame. use_masks: restrict to the scene's masks.
-    device: torch device for the sweep; None uses the scene images' device. chunk: planes per batch;
-        tile_rows: reference rows per band (None: about 200k pixels per band, bounding memory).
-    num_threads: torch CPU threads while the backend runs; None: torch's setting capped to the cores idle
-        right now (at least 1), because multi-threaded tensor operations stall badly on CPUs that other
-        busy processes share (measured: 120 s with 2 threads vs 19 s with 1 on a loaded 2-core machine).
+    chunk: planes per batch; tile_rows: reference rows per band (None: about 200k pixels per band,
+        bounding memory).
     """
 
     backend: str = "planesweep"
-    min_points: int = 1000
-    cache_dir: str | None = None
     num_sources: int = 2
     num_depths: int | None = None
     sweep_max_size: int | None = 640
@@ -66,25 +93,16 @@ class PlaneSweepConfig:
     window: int = 7
     top_k: int = 2
     min_ncc: float = 0.5
-    min_texture_std: float = 0.005
-    max_reproj_px: float = 1.0
-    max_relative_depth: float = 0.01
-    min_consistent: int = 1
     normal_step: int = 3
     depth_smoothing: int = 2
-    voxel_size: float | None = None
-    radius: float = 1.0
-    use_masks: bool = False
     coarse_min_ncc: float = 0.3
     refine_iterations: int = 3
     refine_step_fraction: float = 0.25
     refine_window: int = 7
     refine_dilation: int = 1
     sigma_colour: float | None = 0.2
-    device: str | None = None
     chunk: int = 16
     tile_rows: int | None = None
-    num_threads: int | None = None
 
 
 @dataclass
@@ -358,35 +376,110 @@ def slanted_window_ncc(
     weights: (P, Q) sample weights summing to 1 per pixel; weighted_ref: (P, Q) the weights times the
     reference intensities minus their weighted mean; ref_norm: (P,) the reference's weighted std;
     sources: (S, H', W'); projected_rays: (S, P, Q, 3) K_s R ray_q; src_offsets: (S, 3) K_s t;
-    depth_ratio: (P, Q); inverse_depth: (K, P); corners: the window's corner sample indices (a plane maps
-    the square window to a convex quadrilateral, so its corners decide whether it stays inside).
+    depth_ratio: (P, Q) shared by all hypotheses, or (K, P, Q) when each hypothesis has its own normal;
+    inverse_depth: (K, P); corners: the window's corner sample indices (a plane maps the square window to a
+    convex quadrilateral, so its corners decide whether it stays inside).
     Returns (S, K, P), -1 where a window leaves a source or crosses behind a camera.
     """
     num_src, src_h, src_w = sources.shape
     num_hyp, num_pix = inverse_depth.shape
     samples = weights.shape[1]
-    z = depth_ratio[None] / inverse_depth[..., None]  # (K, P, Q)
-    plane_ok = (z[..., corners] > 1e-3).all(dim=-1)
+    if depth_ratio.dim() == 2:
+        depth_ratio = depth_ratio[None]
+    # The source pixel of a sample is (z a + o) / (z c + o_z) with a = projected_rays, o = src_offsets; in
+    # terms of w = 1 / z, (a + o w) / (c + o_z w): one (K, P, Q) tensor shared by all sources, and no
+    # (K, P, Q, 3) intermediate (these element-wise passes, not the sampling, bound the speed on a CPU).
+    w = inverse_depth[..., None] / depth_ratio  # (K, P, Q)
+    plane_ok = (w[..., corners] > 0).all(dim=-1) & (w[..., corners] < 1e3).all(dim=-1)
+    grid = torch.empty(num_hyp, num_pix, samples, 2, dtype=w.dtype, device=w.device)
     scores = []
     for s in range(num_src):
-        pix = z[..., None] * projected_rays[s] + src_offsets[s]  # (K, P, Q, 3)
-        depth = pix[..., 2].clamp_min(1e-8)
-        u = pix[..., 0] / depth
-        v = pix[..., 1] / depth
-        cu, cv, cz = u[..., corners], v[..., corners], pix[..., corners, 2]
-        inside = ((cz > 1e-6) & (cu >= 0.5) & (cu <= src_w - 0.5) & (cv >= 0.5) & (cv <= src_h - 0.5)).all(-1)
-        grid = torch.stack([u * (2.0 / src_w) - 1.0, v * (2.0 / src_h) - 1.0], dim=-1)
+        ray_x, ray_y, ray_z = projected_rays[s].unbind(-1)  # (P, Q) each
+        off_x, off_y, off_z = (float(v) for v in src_offsets[s])
+        # grid_sample's normalised coordinates directly:
+        # 2 u / W - 1 = ((2 a_x / W - c) + (2 o_x / W - o_z) w) / den.
+        denominator = torch.add(ray_z, w, alpha=off_z)
+        reciprocal = denominator.reciprocal()
+        torch.mul(torch.add(ray_x * (2.0 / src_w) - ray_z, w, alpha=2.0 * off_x / src_w - off_z), reciprocal,
+                  out=grid[..., 0])  # fmt: skip
+        torch.mul(torch.add(ray_y * (2.0 / src_h) - ray_z, w, alpha=2.0 * off_y / src_h - off_z), reciprocal,
+                  out=grid[..., 1])  # fmt: skip
+        # Corners at least half a pixel inside the source.
+        cu, cv = grid[..., corners, 0], grid[..., corners, 1]
+        margin_u, margin_v = 1.0 - 1.0 / src_w, 1.0 - 1.0 / src_h
+        inside = ((denominator[..., corners] > 1e-6 * w[..., corners]) & (cu.abs() <= margin_u)
+                  & (cv.abs() <= margin_v)).all(-1)  # fmt: skip
         values = F.grid_sample(
-            sources[s][None, None], grid.reshape(1, num_hyp * num_pix, samples, 2), mode="bilinear",
+            sources[s][None, None], grid.view(1, num_hyp * num_pix, samples, 2), mode="bilinear",
             padding_mode="border", align_corners=False,
-        ).reshape(num_hyp, num_pix, samples)  # fmt: skip
-        # Weighted ZNCC; with a (weighted) zero-mean reference the covariance needs no centring of v.
-        weighted = weights * values
-        mean = weighted.sum(dim=-1)
-        variance = ((weighted * values).sum(dim=-1) - mean * mean).clamp_min(0)
-        ncc = (values * weighted_ref).sum(dim=-1) / (variance.sqrt() * ref_norm).clamp_min(1e-8)
+        ).view(num_hyp, num_pix, samples)  # fmt: skip
+        # Weighted ZNCC; with a (weighted) zero-mean reference the covariance needs no centring of v. The
+        # per-pixel weighted sums are batched matrix products over the hypotheses.
+        by_pixel = values.transpose(0, 1)  # (P, K, Q)
+        mean = torch.bmm(by_pixel, weights[..., None])[..., 0].T  # (K, P)
+        second = torch.bmm(by_pixel * by_pixel, weights[..., None])[..., 0].T
+        cross = torch.bmm(by_pixel, weighted_ref[..., None])[..., 0].T
+        # E[v^2] - E[v]^2 cancels in float32: a flat source window can come out with a variance of ~1e-9
+        # and a covariance of rounding noise, a "correlation" of hundreds. A variance floor scores such
+        # windows near 0, and the clamp keeps every score a correlation.
+        variance = (second - mean * mean).clamp_min(MIN_WINDOW_VARIANCE)
+        ncc = (cross / (variance.sqrt() * ref_norm.clamp_min(MIN_WINDOW_STD))).clamp(-1.0, 1.0)
         scores.append(torch.where(inside & plane_ok, ncc, -1.0))
     return torch.stack(scores)
+
+
+@dataclass
+class ReferenceWindows:
+    """The reference side of a batch of P windows of Q samples each (see ``reference_windows``).
+
+    rays: (P, Q, 3) the samples' camera rays (z = 1); centre_rays: (P, 3); weights: (P, Q) summing to 1;
+    weighted_ref: (P, Q) weights times the intensities minus their weighted mean; ref_norm: (P,).
+    """
+
+    rays: torch.Tensor
+    centre_rays: torch.Tensor
+    weights: torch.Tensor
+    weighted_ref: torch.Tensor
+    ref_norm: torch.Tensor
+
+
+def reference_windows(
+    reference: torch.Tensor,
+    rows: torch.Tensor,
+    cols: torch.Tensor,
+    offsets: torch.Tensor,
+    spatial_weights: torch.Tensor,
+    inverse_k: torch.Tensor,
+    sigma_colour: float | None,
+) -> ReferenceWindows:
+    """Bilateral-weighted windows about pixels (rows, cols) (P,) of ``reference`` (H, W).
+
+    offsets: (Q, 2) sample offsets (dx, dy); spatial_weights: (1, Q); inverse_k: (3, 3) the inverse
+    intrinsics; sigma_colour: intensity scale of the bilateral weight (None or 0: spatial weight only).
+    """
+    height, width = reference.shape
+    dtype = offsets.dtype
+    centre = torch.stack([cols.to(dtype) + 0.5, rows.to(dtype) + 0.5], dim=-1)  # (P, 2)
+    samples = centre[:, None] + offsets[None]  # (P, Q, 2)
+    rays = torch.cat([samples, torch.ones_like(samples[..., :1])], dim=-1) @ inverse_k.T  # (P, Q, 3)
+    centre_rays = torch.cat([centre, torch.ones_like(centre[:, :1])], dim=-1) @ inverse_k.T
+    ref_grid = torch.stack(
+        [samples[..., 0] * (2.0 / width) - 1.0, samples[..., 1] * (2.0 / height) - 1.0], -1
+    )
+    ref_values = F.grid_sample(
+        reference[None, None], ref_grid[None], mode="bilinear", padding_mode="border", align_corners=False
+    )[0, 0]
+    # Bilateral weights (as in COLMAP's PatchMatch): samples unlike the centre pixel count less, so a
+    # window straddling an occlusion edge is ruled by the centre's side and the edge does not fatten.
+    weights = spatial_weights.expand_as(ref_values)
+    if sigma_colour:
+        contrast = ref_values - reference[rows, cols][:, None]
+        weights = weights * torch.exp(-0.5 * (contrast / sigma_colour) ** 2)
+    weights = weights / weights.sum(dim=1, keepdim=True)
+    ref_centred = ref_values - (weights * ref_values).sum(dim=1, keepdim=True)
+    weighted_ref = weights * ref_centred
+    ref_norm = (weighted_ref * ref_centred).sum(dim=1).sqrt()
+    return ReferenceWindows(rays, centre_rays, weights, weighted_ref, ref_norm)
 
 
 def refine_slanted(
@@ -430,26 +523,9 @@ def refine_slanted(
     rows, cols = torch.nonzero(active, as_tuple=True)
     for start in range(0, rows.numel(), chunk):
         r, c = rows[start : start + chunk], cols[start : start + chunk]
-        centre = torch.stack([c.to(dtype) + 0.5, r.to(dtype) + 0.5], dim=-1)  # (P, 2)
-        samples = centre[:, None] + offsets[None]  # (P, Q, 2)
-        rays = torch.cat([samples, torch.ones_like(samples[..., :1])], dim=-1) @ inverse_k.T  # (P, Q, 3)
-        centre_rays = torch.cat([centre, torch.ones_like(centre[:, :1])], dim=-1) @ inverse_k.T
-        ref_grid = torch.stack(
-            [samples[..., 0] * (2.0 / width) - 1.0, samples[..., 1] * (2.0 / height) - 1.0], -1
-        )
-        ref_values = F.grid_sample(
-            reference[None, None], ref_grid[None], mode="bilinear", padding_mode="border", align_corners=False
-        )[0, 0]
-        # Bilateral weights (as in COLMAP's PatchMatch): samples unlike the centre pixel count less, so a
-        # window straddling an occlusion edge is ruled by the centre's side and the edge does not fatten.
-        weights = spatial_weights.expand_as(ref_values)
-        if cfg.sigma_colour:
-            contrast = ref_values - reference[r, c][:, None]
-            weights = weights * torch.exp(-0.5 * (contrast / cfg.sigma_colour) ** 2)
-        weights = weights / weights.sum(dim=1, keepdim=True)
-        ref_centred = ref_values - (weights * ref_values).sum(dim=1, keepdim=True)
-        weighted_ref = weights * ref_centred
-        ref_norm = (weighted_ref * ref_centred).sum(dim=1).sqrt()
+        windows = reference_windows(reference, r, c, offsets, spatial_weights, inverse_k, cfg.sigma_colour)
+        rays, centre_rays = windows.rays, windows.centre_rays
+        weights, weighted_ref, ref_norm = windows.weights, windows.weighted_ref, windows.ref_norm
         normals = normals_camera[r, c].to(dtype)
         # Plane n.X = n.X_p with X_p = centre_ray / inverse depth: a window ray meets it at
         # z = (n.centre_ray / n.ray) / inverse depth.
@@ -635,19 +711,26 @@ def idle_thread_count(wanted: int) -> int:
     return max(1, min(wanted, math.floor(idle + 0.25)))
 
 
+@contextmanager
+def cpu_threads(num_threads: int | None):
+    """Run the block with ``num_threads`` torch CPU threads (None: torch's setting capped to the idle
+    cores), restoring the previous setting afterwards."""
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(num_threads or idle_thread_count(previous_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
 def run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
     """The ``planesweep`` backend: depth maps, depth-map normals, multi-view-consistent fusion.
 
     scene: a Scene restricted to the views to use. Returns dict with points, normals, colours (M, 3) float32
     on the CPU, in the scene frame, plus diagnostics (per-view valid pixel counts, planes per view).
     """
-
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.num_threads or idle_thread_count(previous_threads))
-    try:
+    with cpu_threads(cfg.num_threads):
         return _run_planesweep(scene, cfg)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def _run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:

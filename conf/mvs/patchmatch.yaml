@@ -1,0 +1,12 @@
+# Our learning-free PatchMatch stereo in torch (CPU or GPU): the default where COLMAP has no CUDA.
+# Every field of sparsecraft.mvs.patchmatch.PatchMatchConfig can be set here; the rest keep the
+# dataclass defaults (measured on DTU scan 24, spot_dtu and the built-in scene, all view sets:
+# experiments/results/mvs.md).
+_target_: sparsecraft.mvs.patchmatch.PatchMatchConfig
+backend: patchmatch
+min_points: 1000
+cache_dir: ${paths.cache_dir}/mvs
+radius: ${model.radius}
+use_masks: false
+device: null
+num_threads: null
