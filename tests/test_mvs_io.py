@@ -390,3 +390,29 @@ def align_similarity(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     rotation = u @ torch.diag(sign) @ vt
     scale = (sigma * sign).sum() / a.pow(2).sum(-1).mean()
     return (scale * a @ rotation.T) + mu_t
+
+
+# ---------------------------------------------------------------------------------------------- file modes
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_written_files_follow_the_umask(tmp_path, umask):
+    """The atomic writer's temporary file is owner-only (mkstemp); what it leaves must have the mode a
+    plain open() gives, 0666 less the umask, so results on a shared disk stay readable to the group."""
+    import os
+
+    from sparsecraft.mvs.cues import MVSCues, save_cached
+    from sparsecraft.scene.io import atomic_write_text
+
+    points = torch.rand(4, 3)
+    normals = F.normalize(torch.rand(4, 3), dim=-1)
+    previous = os.umask(umask)
+    try:
+        paths = [
+            atomic_write_text(tmp_path / "metrics.json", "{}"),
+            write_ply(tmp_path / "cues.ply", points, normals, torch.rand(4, 3)),
+        ]
+        save_cached(tmp_path / "cache" / "entry.npz", {"k": 1}, MVSCues(points, normals, torch.rand(4, 3)))
+        paths.append(tmp_path / "cache" / "entry.npz")
+    finally:
+        os.umask(previous)
+    for path in paths:
+        assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask, path

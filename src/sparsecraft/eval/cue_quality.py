@@ -3,6 +3,8 @@ surface of a synthetic scene. Used by the MVS tests and by ``experiments/bench_m
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -50,7 +52,9 @@ def mask_hull_metrics(scene, points: torch.Tensor, train_views: list[int], dilat
 def surface_metrics(scene, points: torch.Tensor, normals: torch.Tensor) -> dict:
     """Cue points (M, 3) and normals (M, 3) against a synthetic scene's exact SDF, in units of the scene
     radius: median and 90th-percentile |SDF|, and the median angle (degrees) between the normals and the SDF
-    gradient."""
+    gradient (NaN for an empty cloud)."""
+    if points.shape[0] == 0:
+        return {"points": 0, "median": math.nan, "p90": math.nan, "normal_median_deg": math.nan}
     points = points.double().requires_grad_(True)
     sdf = scene.ground_truth.sdf(points)
     (gradient,) = torch.autograd.grad(sdf.sum(), points)

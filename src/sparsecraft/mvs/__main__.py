@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import yaml
@@ -134,11 +132,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as handle:
-        json.dump(payload, handle, indent=2, sort_keys=True)
-    os.chmod(handle.name, 0o644)
-    Path(handle.name).replace(path)
+    from sparsecraft.scene.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
 
 if __name__ == "__main__":

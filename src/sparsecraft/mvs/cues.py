@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +27,7 @@ from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfi
 from sparsecraft.mvs.file_backend import FileConfig
 from sparsecraft.mvs.patchmatch import PatchMatchConfig
 from sparsecraft.mvs.planesweep import PlaneSweepConfig
+from sparsecraft.scene.io import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -247,9 +248,9 @@ def _check_count(cues: MVSCues, cfg: MVSConfig, scene) -> MVSCues:
         raise MVSError(
             f"{cfg.backend}: only {len(cues)} points from views {cues.view_ids} (angles between views: "
             f"{angles}), fewer than mvs.min_points={cfg.min_points}" + (f" ({detail})" if detail else "")
-            + "; remedies: add views (stereo needs pairs under ~40 deg apart), mvs=patchmatch if another "
-            "backend ran, mvs=file mvs.path=<your cloud.ply>, a lower mvs.min_points, or mvs=none (no MVS "
-            "losses)"
+            + "; remedies: add views (stereo needs pairs under ~40 deg apart), another backend "
+            "(mvs=patchmatch, or mvs=colmap_dense with a CUDA build of pycolmap), your own cloud "
+            "(mvs=file mvs.path=cloud.ply), a lower mvs.min_points, or mvs=none (no MVS losses)"
         )  # fmt: skip
     return cues
 
@@ -325,23 +326,16 @@ def load_cached(path: Path, key: dict) -> dict | None:
 
 def save_cached(path: Path, key: dict, cues: MVSCues) -> None:
     """Write the entry atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(
-                handle,
-                points=cues.points.numpy(),
-                normals=cues.normals.numpy(),
-                colours=cues.colours.numpy(),
-                key=np.array(json.dumps(key, sort_keys=True)),
-                info=np.array(json.dumps(cues.info, sort_keys=True)),
-            )
-        os.chmod(tmp, 0o644)  # mkstemp creates owner-only files
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
+        points=cues.points.numpy(),
+        normals=cues.normals.numpy(),
+        colours=cues.colours.numpy(),
+        key=np.array(json.dumps(key, sort_keys=True)),
+        info=np.array(json.dumps(cues.info, sort_keys=True)),
+    )
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _jsonable(value) -> bool:

@@ -31,6 +31,7 @@ from sparsecraft.mvs.planesweep import (
     DenseStereoConfig,
     box_filter,
     cpu_threads,
+    fused_cloud,
     reference_windows,
     select_sources,
     slanted_window_ncc,
@@ -248,9 +249,8 @@ def _hypotheses(
     generator: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate planes for pixels (rows, cols) (P,): the eight neighbours' planes (from ``state``, see
-    ``neighbour_state``) extended to each pixel's ray,
-    a fresh random plane, and the own plane with its depth, its normal, or both perturbed.
-    Returns normals (K, P, 3) and inverse depths (K, P)."""
+    ``neighbour_state``) extended to each pixel's ray, a fresh random plane, and the own plane with its
+    depth, its normal, or both perturbed. Returns normals (K, P, 3) and inverse depths (K, P)."""
     height, width = planes.inverse.shape
     rays = level.rays[rows, cols]  # (P, 3)
     directions = F.normalize(rays, dim=-1)
@@ -458,8 +458,6 @@ def run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
 
 
 def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
-    from sparsecraft.mvs.fusion import fuse_depth_maps
-
     device = torch.device(cfg.device) if cfg.device else scene.images.device
     images = scene.images.to(device=device, dtype=torch.float32)
     gray = to_gray(images)
@@ -501,29 +499,15 @@ def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
     normals = torch.stack(
         [planes.normal @ camera_to_scene[ref, :3, :3].float().T for ref, (planes, _) in enumerate(results)]
     )
-    match_seconds = time.perf_counter() - started
-    fused = fuse_depth_maps(
-        depth, valid, normals, valid, images, intrinsics, scene_to_camera,
-        max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
-        min_consistent=cfg.min_consistent, voxel_size=cfg.voxel_size,
-    )  # fmt: skip
-    return {
-        "points": fused["points"].cpu(),
-        "normals": fused["normals"].cpu(),
-        "colours": fused["colours"].cpu(),
-        "info": {
-            "valid_pixels": [int(v.sum()) for v in valid],
-            "sources": sources,
-            "pyramid": [list(s) for s in pyramid_sizes(*gray.shape[1:], cfg.coarse_max_size)],
-            "voxel_size": fused["voxel_size"],
-            "photometric_seconds": round(photometric_seconds, 3),
-            "geometric_seconds": round(match_seconds - photometric_seconds, 3),
-            "fusion_seconds": round(time.perf_counter() - started - match_seconds, 3),
-        },
-        "depth": depth,
-        "valid": valid,
-        "score": torch.stack([planes.score for planes, _ in results]),
+    info = {
+        "sources": sources,
+        "pyramid": [list(s) for s in pyramid_sizes(*gray.shape[1:], cfg.coarse_max_size)],
+        "photometric_seconds": round(photometric_seconds, 3),
+        "geometric_seconds": round(time.perf_counter() - started - photometric_seconds, 3),
     }
+    result = fused_cloud(depth, valid, normals, valid, images, intrinsics, scene_to_camera, cfg, info)
+    result["score"] = torch.stack([planes.score for planes, _ in results])
+    return result
 
 
 def _depth_maps(

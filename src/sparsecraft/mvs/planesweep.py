@@ -734,7 +734,6 @@ def run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
 
 
 def _run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
-    from sparsecraft.mvs.fusion import fuse_depth_maps
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
 
     sweep = sweep_all_views(scene, cfg)
@@ -750,9 +749,36 @@ def _run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
         )  # fmt: skip
         normals.append(n)
         normals_ok.append(ok)
-    fused = fuse_depth_maps(
+    normals_seconds = time.perf_counter() - fusion_started
+    info = {"num_depths": sweep["num_depths"], "sources": sweep["sources"], **sweep["timings"]}
+    result = fused_cloud(
         depth, valid, torch.stack(normals), torch.stack(normals_ok), sweep["images"], sweep["intrinsics"],
-        sweep["scene_to_camera"], max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
+        sweep["scene_to_camera"], cfg, info,
+    )  # fmt: skip
+    result["info"]["fusion_seconds"] += round(normals_seconds, 3)
+    return result
+
+
+def fused_cloud(
+    depth: torch.Tensor,
+    valid: torch.Tensor,
+    normals: torch.Tensor,
+    normals_valid: torch.Tensor,
+    images: torch.Tensor,
+    intrinsics: torch.Tensor,
+    scene_to_camera: torch.Tensor,
+    cfg: DenseStereoConfig,
+    info: dict,
+) -> dict:
+    """A dense backend's result: the depth maps fused with ``cfg``'s consistency settings (arguments as in
+    ``sparsecraft.mvs.fusion.fuse_depth_maps``). Returns points, normals, colours (M, 3) on the CPU, info
+    (``info`` plus valid pixel counts, voxel size, fusion time), depth and valid."""
+    from sparsecraft.mvs.fusion import fuse_depth_maps
+
+    started = time.perf_counter()
+    fused = fuse_depth_maps(
+        depth, valid, normals, normals_valid, images, intrinsics, scene_to_camera,
+        max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
         min_consistent=cfg.min_consistent, voxel_size=cfg.voxel_size,
     )  # fmt: skip
     return {
@@ -761,11 +787,9 @@ def _run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
         "colours": fused["colours"].cpu(),
         "info": {
             "valid_pixels": [int(v.sum()) for v in valid],
-            "num_depths": sweep["num_depths"],
-            "sources": sweep["sources"],
+            **info,
             "voxel_size": fused["voxel_size"],
-            **sweep["timings"],
-            "fusion_seconds": round(time.perf_counter() - fusion_started, 3),
+            "fusion_seconds": round(time.perf_counter() - started, 3),
         },
         "depth": depth,
         "valid": valid,

@@ -4,13 +4,13 @@ the vertex element of ASCII / binary PLY files (the layout COLMAP's ``fused.ply`
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from sparsecraft.errors import MVSError
+from sparsecraft.scene.io import atomic_write_bytes
 
 # PLY scalar type names (both spellings) -> numpy type codes without byte order.
 _PLY_TYPES = {
@@ -63,18 +63,7 @@ def write_ply(path: str | os.PathLike, points, normals, colours) -> Path:
         "property float nx\nproperty float ny\nproperty float nz\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(header.encode("ascii"))
-            handle.write(data.tobytes())
-        os.chmod(tmp, 0o644)  # mkstemp creates owner-only files
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    return atomic_write_bytes(path, header.encode("ascii") + data.tobytes())
 
 
 def read_ply(path: str | os.PathLike) -> PlyCloud:
