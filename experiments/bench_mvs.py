@@ -1,6 +1,7 @@
 """MVS cue benchmark: backend x scene x view set -> points, accuracy figures, time.
 
     python experiments/bench_mvs.py                       # patchmatch, planesweep, OpenCV SGBM; every case
+    (the SGBM rows need ``pip install opencv-python-headless``; without it they are left out, with a note)
     python experiments/bench_mvs.py --backends patchmatch --cases dtu_scan24,spot_dtu
 
 Cases:
@@ -20,6 +21,7 @@ Results: experiments/results/mvs.json and mvs.md.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -284,8 +286,12 @@ def main() -> int:
     )  # fmt: skip
     args = parser.parse_args()
     THREADS["num_threads"] = args.threads
+    backends = args.backends.split(",")
+    if "sgbm" in backends and importlib.util.find_spec("cv2") is None:
+        print("sgbm rows left out: OpenCV is not installed (pip install opencv-python-headless)")
+        backends.remove("sgbm")
     results = []
-    for backend in args.backends.split(","):
+    for backend in backends:
         for case in args.cases.split(","):
             for row in CASES[case](backend):
                 results.append({"backend": backend, **row})
