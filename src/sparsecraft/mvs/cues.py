@@ -26,7 +26,7 @@ from sparsecraft.errors import ConfigError, MVSError
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
 from sparsecraft.mvs.file_backend import FileConfig
 from sparsecraft.mvs.patchmatch import PatchMatchConfig
-from sparsecraft.mvs.planesweep import PlaneSweepConfig
+from sparsecraft.mvs.planesweep import PlaneSweepConfig, viewing_angles
 from sparsecraft.scene.io import atomic_write_bytes
 
 log = logging.getLogger(__name__)
@@ -234,8 +234,7 @@ def clean_cloud(points, normals, colours, radius: float = 1.0):
 def baseline_angles(scene) -> list[tuple[int, int, float]]:
     """(view id, view id, degrees) for every pair of views: the angle between their directions from the
     scene centre, which is what makes stereo hard (25-40 degrees is wide, over 60 rarely matches)."""
-    directions = torch.nn.functional.normalize(scene.camera_centres_scene.to(torch.float64), dim=-1)
-    angles = torch.rad2deg(torch.arccos((directions @ directions.T).clamp(-1, 1)))
+    angles = viewing_angles(scene.camera_centres_scene)
     ids = [int(v) for v in scene.view_ids]
     return [(ids[i], ids[j], float(angles[i, j])) for i in range(len(ids)) for j in range(i + 1, len(ids))]
 

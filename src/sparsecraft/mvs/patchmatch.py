@@ -29,16 +29,17 @@ import torch.nn.functional as F
 from sparsecraft.errors import MVSError
 from sparsecraft.mvs.planesweep import (
     DenseStereoConfig,
-    box_filter,
     cpu_threads,
     fused_cloud,
     reference_windows,
+    resized_intrinsics,
     select_sources,
     slanted_window_ncc,
     sphere_depth_range,
     to_gray,
     window_corners,
     window_offsets,
+    window_std,
 )
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 
@@ -335,31 +336,41 @@ def patchmatch_level(
     return planes
 
 
+@dataclass
+class PyramidLevel:
+    """All views at one image size: gray (N, h, w) and intrinsics (N, 3, 3) float64 for that size."""
+
+    gray: torch.Tensor
+    intrinsics: torch.Tensor
+
+
+def image_pyramid(gray: torch.Tensor, intrinsics: torch.Tensor, coarse_max_size: int) -> list[PyramidLevel]:
+    """The views from coarsest to full size (``pyramid_sizes``). gray: (N, H, W); intrinsics: (N, 3, 3)."""
+    full = tuple(gray.shape[1:])
+    return [
+        PyramidLevel(
+            gray if size == full else F.interpolate(gray[:, None], size=size, mode="area")[:, 0],
+            resized_intrinsics(intrinsics, size, full),
+        )
+        for size in pyramid_sizes(*full, coarse_max_size)
+    ]
+
+
 def _make_level(
-    gray: torch.Tensor,
-    intrinsics: torch.Tensor,
+    pyramid_level: PyramidLevel,
     scene_to_camera: torch.Tensor,
     ref: int,
     sources: list[int],
-    size: tuple[int, int],
     mask: torch.Tensor | None,
     cfg: PatchMatchConfig,
 ) -> _Level:
-    """The matching problem of view ``ref`` against ``sources`` at image size ``size`` = (H, W)."""
-    full_h, full_w = gray.shape[1:]
-    height, width = size
-    if (height, width) != (full_h, full_w):
-        gray = F.interpolate(gray[:, None], size=size, mode="area")[:, 0]
-    k = intrinsics.clone()
-    k[:, 0] *= width / full_w
-    k[:, 1] *= height / full_h
+    """The matching problem of view ``ref`` against ``sources`` at one pyramid level."""
+    gray, k = pyramid_level.gray, pyramid_level.intrinsics
+    size = height, width = tuple(gray.shape[1:])
     camera_to_scene = invert_rigid(scene_to_camera)
     ref_to_src = scene_to_camera[sources] @ camera_to_scene[ref]
     near, far, hit = sphere_depth_range(k[ref], scene_to_camera[ref], height, width, cfg.radius)
-    texture = (
-        box_filter(gray[ref : ref + 1] ** 2, cfg.window) - box_filter(gray[ref : ref + 1], cfg.window) ** 2
-    )
-    candidate = hit & (texture[0].clamp_min(0).sqrt() >= cfg.min_texture_std)
+    candidate = hit & (window_std(gray[ref : ref + 1], cfg.window)[0] >= cfg.min_texture_std)
     if mask is not None:
         small = F.interpolate(mask[None, None].float(), size=size, mode="area")[0, 0]
         candidate &= small > 0
@@ -411,8 +422,7 @@ def _upsample_planes(coarse: PlaneMaps, coarse_level: _Level, fine: _Level) -> P
 
 
 def patchmatch_view(
-    gray: torch.Tensor,
-    intrinsics: torch.Tensor,
+    pyramid: list[PyramidLevel],
     scene_to_camera: torch.Tensor,
     ref: int,
     sources: list[int],
@@ -421,19 +431,20 @@ def patchmatch_view(
     generator: torch.Generator,
     chunk: int,
 ) -> tuple[PlaneMaps, _Level]:
-    """Coarse-to-fine PatchMatch of view ``ref``. gray: (N, H, W); intrinsics: (N, 3, 3) float64;
-    scene_to_camera: (N, 4, 4) float64; mask: (H, W) bool or None. Returns the full-size planes and level."""
-    sizes = pyramid_sizes(*gray.shape[1:], cfg.coarse_max_size)
+    """Coarse-to-fine PatchMatch of view ``ref`` over ``image_pyramid``'s levels. scene_to_camera: (N, 4, 4)
+    float64; mask: (H, W) bool or None. Returns the full-size planes and level."""
     planes, previous, done = None, None, 0
-    for index, size in enumerate(sizes):
-        level = _make_level(gray, intrinsics, scene_to_camera, ref, sources, size, mask, cfg)
+    for index, pyramid_level in enumerate(pyramid):
+        level = _make_level(pyramid_level, scene_to_camera, ref, sources, mask, cfg)
+        size = level.reference.shape
+        device = level.reference.device
         if planes is None:
             directions = F.normalize(level.rays, dim=-1)
             planes = PlaneMaps(
-                inverse=level.inverse_low + torch.rand(size, generator=generator, device=gray.device)
+                inverse=level.inverse_low + torch.rand(size, generator=generator, device=device)
                 * (level.inverse_high - level.inverse_low),
                 normal=random_normals(directions, cfg.max_tilt_deg, generator),
-                score=torch.full(size, -1.0, device=gray.device),
+                score=torch.full(size, -1.0, device=device),
             )  # fmt: skip
         else:
             planes = _upsample_planes(planes, previous, level)
@@ -470,10 +481,10 @@ def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
     chunk = cfg.chunk if device.type == "cpu" else 8 * cfg.chunk
     started = time.perf_counter()
     views = range(gray.shape[0])
+    pyramid = image_pyramid(gray, intrinsics, cfg.coarse_max_size)
     results = [
         patchmatch_view(
-            gray,
-            intrinsics,
+            pyramid,
             scene_to_camera,
             ref,
             sources[ref],
@@ -487,9 +498,7 @@ def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
     depth, valid = _depth_maps(results, cfg)
     photometric_seconds = time.perf_counter() - started
     if cfg.geometric_iterations > 0 and len(views) > 1:
-        done = cfg.iterations + cfg.fine_iterations * (
-            len(pyramid_sizes(*gray.shape[1:], cfg.coarse_max_size)) - 1
-        )
+        done = cfg.iterations + cfg.fine_iterations * (len(pyramid) - 1)
         for ref in views:
             planes, level = results[ref]
             level.geometry = _source_depths(depth, intrinsics, scene_to_camera, ref, sources[ref])
@@ -501,7 +510,7 @@ def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
     )
     info = {
         "sources": sources,
-        "pyramid": [list(s) for s in pyramid_sizes(*gray.shape[1:], cfg.coarse_max_size)],
+        "pyramid": [list(level.gray.shape[1:]) for level in pyramid],
         "photometric_seconds": round(photometric_seconds, 3),
         "geometric_seconds": round(time.perf_counter() - started - photometric_seconds, 3),
     }

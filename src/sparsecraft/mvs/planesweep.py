@@ -134,6 +134,29 @@ def box_filter(images: torch.Tensor, window: int) -> torch.Tensor:
     return x[:, 0]
 
 
+def viewing_angles(camera_centres: torch.Tensor) -> torch.Tensor:
+    """Angles in degrees (N, N) between the views' directions from the scene centre (camera_centres (N, 3)
+    in the scene frame): what sets a stereo pair's baseline."""
+    directions = F.normalize(camera_centres.to(torch.float64), dim=-1)
+    return torch.rad2deg(torch.arccos((directions @ directions.T).clamp(-1, 1)))
+
+
+def window_std(images: torch.Tensor, window: int) -> torch.Tensor:
+    """Intensity standard deviation over each ``window`` x ``window`` neighbourhood. images: (B, H, W)."""
+    return (box_filter(images**2, window) - box_filter(images, window) ** 2).clamp_min(0).sqrt()
+
+
+def resized_intrinsics(
+    intrinsics: torch.Tensor, size: tuple[int, int], full: tuple[int, int]
+) -> torch.Tensor:
+    """Intrinsics (..., 3, 3) of images of ``full`` = (H, W) resampled to ``size`` = (h, w) (pixel centres
+    at +0.5, so the first two rows scale)."""
+    scaled = intrinsics.clone()
+    scaled[..., 0, :] *= size[1] / full[1]
+    scaled[..., 1, :] *= size[0] / full[0]
+    return scaled
+
+
 def select_sources(
     camera_centres: torch.Tensor, num_sources: int, min_angle_deg: float = 1.0
 ) -> list[list[int]]:
@@ -142,8 +165,7 @@ def select_sources(
 
     camera_centres: (N, 3) in the scene frame. Returns N lists of indices.
     """
-    directions = F.normalize(camera_centres.to(torch.float64), dim=-1)
-    angles = torch.rad2deg(torch.arccos((directions @ directions.T).clamp(-1, 1)))
+    angles = viewing_angles(camera_centres)
     sources = []
     for ref in range(len(camera_centres)):
         order = [int(i) for i in torch.argsort(angles[ref]) if int(i) != ref]
@@ -610,11 +632,9 @@ def sweep_all_views(scene, cfg: PlaneSweepConfig) -> dict:
     sweep_gray = (
         F.interpolate(gray[:, None], size=(sweep_h, sweep_w), mode="area")[:, 0] if factor > 1 else gray
     )
-    sweep_k = intrinsics.clone()
-    sweep_k[:, 0] *= sweep_w / width
-    sweep_k[:, 1] *= sweep_h / height
+    sweep_k = resized_intrinsics(intrinsics, (sweep_h, sweep_w), (height, width))
     iterations = cfg.refine_iterations + (math.ceil(math.log2(factor)) if factor > 1 else 0)
-    texture = (box_filter(gray**2, cfg.window) - box_filter(gray, cfg.window) ** 2).clamp_min(0).sqrt()
+    texture = window_std(gray, cfg.window)
     depths, scores, valids, counts = [], [], [], []
     timings = {"sweep_seconds": 0.0, "refine_seconds": 0.0}
     for ref in range(num_views):
