@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)"
 	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m sparsecraft.fields.fused_cpu || echo "(the pure-torch hash grid will be used)"
 	touch $(STAMP)
 
 install: $(STAMP)

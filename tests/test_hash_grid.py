@@ -59,7 +59,7 @@ def brute_force_encoding(grid: HashGrid, points: np.ndarray) -> np.ndarray:
                 for d in range(3):
                     weight *= fraction[d] if corner[d] else 1.0 - fraction[d]
                 f0 = level * grid.n_features_per_level
-                out[p, f0 : f0 + grid.n_features_per_level] += weight * table[:, offset + index]
+                out[p, f0 : f0 + grid.n_features_per_level] += weight * table[offset + index, :]
     return out
 
 
@@ -126,7 +126,7 @@ def test_level_mask_zeroes_outputs_and_gradients(skip_inactive_levels):
     assert torch.all(features_per_level[:, :3].abs().sum(dim=(0, 2)) > 0)
     (out * torch.randn_like(out)).sum().backward()
     grad_norm_per_level = [
-        grid.table.grad[:, offset : offset + size].abs().sum().item()
+        grid.table.grad[offset : offset + size].abs().sum().item()
         for offset, size in zip(grid.level_offsets, grid.level_table_sizes)
     ]
     assert all(g > 0 for g in grad_norm_per_level[:3])

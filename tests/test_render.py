@@ -629,3 +629,30 @@ def test_next_train_ray_count():
     # No samples at all counts as one; never fewer than one ray.
     assert next_train_ray_count(10, 0, 5, 1024) == 14
     assert next_train_ray_count(1, 10**9, 1, 1024) == 1
+
+
+@pytest.mark.parametrize("wave_steps", [7, 64])
+def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
+    step, inv_s = DIAGONAL_STEP, 2000.0
+    origins, directions = camera_rays(24)
+    grid = sphere_grid(step, inv_s, resolution=64)
+    common = dict(
+        radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]), occupancy_grid=grid
+    )
+    full = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), **common)
+    exact = render_rays(
+        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
+        termination_threshold=0.0, wave_steps=wave_steps, **common,
+    )  # fmt: skip
+    for key in ("rgb", "opacity", "depth", "normal"):
+        torch.testing.assert_close(exact[key], full[key], rtol=1e-5, atol=1e-5)
+    threshold = 1e-4
+    terminated = render_rays(
+        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
+        termination_threshold=threshold, wave_steps=wave_steps, **common,
+    )  # fmt: skip
+    # Colours are at most 1 and the background fill too: the dropped light is below the threshold.
+    assert (terminated["rgb"] - full["rgb"]).abs().max() <= threshold + 1e-6
+    assert (terminated["opacity"] - full["opacity"]).abs().max() <= threshold + 1e-6
+    # The grid keeps a band at the front and one at the back of the sphere; the back one is never shaded.
+    assert terminated["num_samples_foreground"] < 0.6 * full["num_samples_foreground"]

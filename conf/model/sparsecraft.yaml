@@ -8,7 +8,10 @@ num_samples_per_ray: 1024
 background_samples: 64
 background_far: 10.0
 variance_init: 0.3
-eval_chunk: 2048
+eval_chunk: 8192
+# Evaluation renders (validation, test views) stop a ray once its transmittance is below this: a pixel
+# changes by at most this much, the samples behind the surface are never shaded. null: shade all.
+eval_termination: 1.0e-4
 # true: occupancy cells deep inside the object are skipped too (same image, far fewer samples on a CPU);
 # false: the official grid, where the interior stays occupied.
 occupancy_skips_interior: true

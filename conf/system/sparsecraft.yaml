@@ -60,6 +60,8 @@ optimizer:
   eps: 1.0e-15
   weight_decay: 0.01
   variance_weight_decay: 0.01
+  # torch's fused AdamW kernel; null: wherever it exists (float parameters on the CPU or CUDA).
+  fused: null
 rays:
   _target_: sparsecraft.system.RayBudget
   initial_rays: 256

@@ -36,8 +36,9 @@ class SparseCraftModel(nn.Module):
         background_samples: int = 64,
         background_far: float = 10.0,
         variance_init: float = 0.3,
-        eval_chunk: int = 2048,
+        eval_chunk: int = 8192,
         occupancy_skips_interior: bool = True,
+        eval_termination: float | None = 1e-4,
     ) -> None:
         super().__init__()
         self.sdf_field = sdf_field
@@ -52,6 +53,7 @@ class SparseCraftModel(nn.Module):
         self.background_samples = background_samples
         self.background_far = background_far
         self.eval_chunk = eval_chunk
+        self.eval_termination = eval_termination
         self.occupancy_skips_interior = occupancy_skips_interior
         # inv_s = exp(10 v), learned (method.md s1.3).
         self.variance = nn.Parameter(torch.tensor(float(variance_init)))
@@ -141,7 +143,11 @@ class SparseCraftModel(nn.Module):
         shape = origins.shape[:-1]
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified=False)
         out = render_rays_chunked(
-            origins.reshape(-1, 3), directions.reshape(-1, 3), chunk=self.eval_chunk, **kwargs
+            origins.reshape(-1, 3),
+            directions.reshape(-1, 3),
+            chunk=self.eval_chunk,
+            termination_threshold=self.eval_termination,
+            **kwargs,
         )
         return {
             key: value.reshape(*shape, *value.shape[1:])

@@ -14,11 +14,13 @@ import time
 from pathlib import Path
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from sparsecraft.config import CONFIG_DIR, apply_debug_preset
 from sparsecraft.errors import CheckpointError, ConfigError, SparseCraftError
 from sparsecraft.scene.io import atomic_write_text
+from sparsecraft.threads import cpu_threads
 
 log = logging.getLogger("sparsecraft")
 
@@ -178,11 +180,18 @@ def print_summary(metrics: dict, output_dir: Path) -> None:
 
 
 def train(cfg: DictConfig) -> dict:
-    import lightning as L
     from hydra.core.hydra_config import HydraConfig
 
     hydra_config = HydraConfig.get()
     cfg = apply_debug_preset(cfg, hydra_config.runtime.choices.get("debug"))
+    with cpu_threads(cfg.get("num_threads")):
+        log.info("torch CPU threads: %d", torch.get_num_threads())
+        return _train(cfg, hydra_config)
+
+
+def _train(cfg: DictConfig, hydra_config) -> dict:
+    import lightning as L
+
     output_dir = Path(hydra_config.runtime.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     last = output_dir / "checkpoints" / "last.ckpt"

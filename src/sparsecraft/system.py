@@ -51,6 +51,9 @@ class OptimizerSettings:
     eps: float = 1e-15
     weight_decay: float = 0.01
     variance_weight_decay: float = 0.01
+    # torch's fused AdamW kernel: one pass per parameter instead of ~10 elementwise ops over it (the hash
+    # tables hold millions of entries). None: wherever it exists (float tensors on the CPU and CUDA).
+    fused: bool | None = None
 
 
 @dataclass
@@ -292,6 +295,13 @@ class SparseCraftSystem(L.LightningModule):
                 "name": "variance",
             }
         )
-        optimizer = torch.optim.AdamW(groups, betas=tuple(settings.betas), eps=settings.eps)
+        fused = settings.fused
+        if fused is None:
+            fused = all(
+                p.dtype.is_floating_point and p.device.type in ("cpu", "cuda")
+                for g in groups
+                for p in g["params"]
+            )
+        optimizer = torch.optim.AdamW(groups, betas=tuple(settings.betas), eps=settings.eps, fused=fused)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self.lr_schedule)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -65,24 +65,50 @@ def _evaluate_block(sdf_fn, xs, ys, zs, device, chunk) -> np.ndarray:
     return values.reshape(len(xs), len(ys), len(zs)).numpy()
 
 
+@dataclass
+class SdfLattice:
+    """SDF samples on a regular lattice: values (Nx, Ny, Nz) at lower + index * spacing."""
+
+    values: np.ndarray
+    lower: np.ndarray
+    spacing: np.ndarray
+
+    def may_hold_surface(self, box_lower: np.ndarray, box_upper: np.ndarray, margin: float) -> bool:
+        """False when every lattice sample around the box is farther than ``margin`` from the zero set
+        by its |SDF|: then no surface crosses the box (for an SDF whose slope stays below
+        margin / (half a cell diagonal), which a margin of a few cell diagonals leaves to spare)."""
+        first = np.floor((box_lower - self.lower) / self.spacing).astype(int) - 1
+        last = np.ceil((box_upper - self.lower) / self.spacing).astype(int) + 1
+        first = np.clip(first, 0, np.array(self.values.shape) - 1)
+        last = np.clip(last, 0, np.array(self.values.shape) - 1)
+        around = self.values[first[0] : last[0] + 1, first[1] : last[1] + 1, first[2] : last[2] + 1]
+        return bool(np.abs(around).min() <= margin)
+
+
 def marching_cubes_blocks(
     sdf_fn: Callable[[torch.Tensor], torch.Tensor],
     lower: np.ndarray,
     upper: np.ndarray,
     resolution: int,
-    block_size: int = 128,
+    block_size: int = 64,
     device: torch.device | str = "cpu",
     chunk: int = 262144,
-) -> Mesh:
+    coarse: SdfLattice | None = None,
+    keep_values: bool = False,
+) -> tuple[Mesh, SdfLattice | None]:
     """Zero level set of ``sdf_fn`` on a resolution^3 lattice over the box [lower, upper].
 
     The lattice is processed in blocks of ``block_size``^3 samples that overlap by one sample, so that
     neighbouring blocks produce the same boundary vertices, which are merged afterwards. Blocks without a
-    sign change are skipped. sdf_fn maps (P, 3) to (P,). Returns a Mesh with outward faces.
+    sign change are skipped; with a ``coarse`` lattice, blocks it shows to be far from the surface
+    (2 coarse cell diagonals) are not even evaluated. sdf_fn maps (P, 3) to (P,). Returns the Mesh, with
+    outward faces, and with ``keep_values`` the whole lattice of SDF values (else None).
     """
     axes = _grid_axes(lower, upper, resolution)
     spacing = (upper - lower) / (resolution - 1)
     starts = list(range(0, resolution - 1, block_size - 1))
+    values_all = np.empty((resolution,) * 3, np.float32) if keep_values else None
+    margin = 2.0 * float(np.linalg.norm(coarse.spacing)) if coarse is not None else 0.0
     vertices, faces, offset = [], [], 0
     for i in starts:
         for j in starts:
@@ -92,21 +118,30 @@ def marching_cubes_blocks(
                 zs = axes[2][k : k + block_size]
                 if min(len(xs), len(ys), len(zs)) < 2:
                     continue
+                box_lower = np.array([xs[0], ys[0], zs[0]])
+                box_upper = np.array([xs[-1], ys[-1], zs[-1]])
+                if coarse is not None and not coarse.may_hold_surface(box_lower, box_upper, margin):
+                    continue
                 values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk)
+                if values_all is not None:
+                    values_all[i : i + len(xs), j : j + len(ys), k : k + len(zs)] = values
                 if values.min() > 0 or values.max() < 0:
                     continue
                 # Marching cubes on -sdf so that faces wind outward for an inside-negative SDF.
                 verts, tris, _, _ = marching_cubes(-values, level=0.0, spacing=tuple(spacing))
-                verts = verts + np.array([xs[0], ys[0], zs[0]])
-                vertices.append(verts)
+                vertices.append(verts + box_lower)
                 faces.append(tris + offset)
                 offset += verts.shape[0]
+    lattice = SdfLattice(values_all, np.asarray(lower, float), spacing) if keep_values else None
     if not vertices:
-        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64))
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)), lattice
     merged = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
     merged.merge_vertices(digits_vertex=int(max(0, -np.log10(spacing.min() * 1e-3))))
     merged.remove_unreferenced_vertices()
-    return Mesh(merged.vertices.astype(np.float32), merged.faces.astype(np.int64))
+    return Mesh(merged.vertices.astype(np.float32), merged.faces.astype(np.int64)), lattice
+
+
+DEFAULT_COARSE_RESOLUTION = 128
 
 
 def extract_mesh(
@@ -114,15 +149,17 @@ def extract_mesh(
     radius: float,
     resolution: int = 512,
     coarse_resolution: int | None = None,
-    block_size: int = 128,
+    block_size: int = 64,
     device: torch.device | str = "cpu",
 ) -> Mesh:
     """Two passes (method.md s8.1): the whole cube [-R, R]^3 at ``coarse_resolution`` (default
-    ``resolution``), then the first mesh's bounding box grown by 10% per side (clamped to the cube) at
-    ``resolution``. Returns the scene-frame mesh (possibly empty)."""
+    min(resolution, 128)), then the first mesh's bounding box grown by 10% per side (clamped to the
+    cube) at ``resolution``, evaluated only in the blocks that the coarse lattice puts near the
+    surface. Returns the scene-frame mesh (possibly empty)."""
     cube_lower, cube_upper = np.full(3, -radius), np.full(3, radius)
-    first = marching_cubes_blocks(
-        sdf_fn, cube_lower, cube_upper, coarse_resolution or resolution, block_size, device
+    coarse_resolution = coarse_resolution or min(resolution, DEFAULT_COARSE_RESOLUTION)
+    first, lattice = marching_cubes_blocks(
+        sdf_fn, cube_lower, cube_upper, coarse_resolution, block_size, device, keep_values=True
     )
     if first.is_empty:
         return first
@@ -130,7 +167,8 @@ def extract_mesh(
     margin = 0.1 * (upper - lower)
     lower = np.maximum(lower - margin, cube_lower)
     upper = np.minimum(upper + margin, cube_upper)
-    return marching_cubes_blocks(sdf_fn, lower, upper, resolution, block_size, device)
+    mesh, _ = marching_cubes_blocks(sdf_fn, lower, upper, resolution, block_size, device, coarse=lattice)
+    return mesh
 
 
 @torch.no_grad()

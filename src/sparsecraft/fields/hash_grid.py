@@ -129,9 +129,10 @@ class HashGrid(ProgressiveLevelState, nn.Module):
 
     forward(x: (P, 3) in [0, 1]^3) -> (P, n_levels * n_features_per_level), level-major.
 
-    All levels' tables live in one Parameter ``table`` of shape (F, sum of level sizes), level ``l``
-    occupying columns [offset_l, offset_l + size_l). Feature-major storage makes the gather and its
-    gradient scatter run along contiguous rows; tcnn's flat vector is the transpose, entry-major.
+    All levels' tables live in one Parameter ``table`` of shape (sum of level sizes, F), level ``l``
+    occupying rows [offset_l, offset_l + size_l). Entry-major storage, tcnn's flat layout, keeps the F
+    features of one vertex in one cache line: a lookup is one random memory access, not F. Checkpoints
+    written with the earlier feature-major (F, N) table load unchanged (they are transposed on load).
 
     Levels >= ``active_levels`` contribute exactly zero (and get zero gradient). With
     ``skip_inactive_levels`` (default) they are not evaluated at all, which gives the same values and
@@ -185,7 +186,7 @@ class HashGrid(ProgressiveLevelState, nn.Module):
         hashed_sizes = self.level_table_sizes[self.n_dense_levels :]
         self._hashed_size_is_power_of_two = all(size & (size - 1) == 0 for size in hashed_sizes)
 
-        self.table = nn.Parameter(torch.empty(self.n_features_per_level, self.n_entries))
+        self.table = nn.Parameter(torch.empty(self.n_entries, self.n_features_per_level))
         nn.init.uniform_(self.table, -init_scale, init_scale)
 
         resolutions = torch.tensor(self.level_resolutions, dtype=torch.int64)
@@ -206,14 +207,21 @@ class HashGrid(ProgressiveLevelState, nn.Module):
 
     def flat_params(self) -> torch.Tensor:
         """(n_entries * F,) copy of the table in tcnn's flat parameter layout (entry-major)."""
-        return self.table.detach().t().reshape(-1).clone()
+        return self.table.detach().reshape(-1).clone()
 
     def load_flat_params(self, flat: torch.Tensor) -> None:
         """Load a tcnn-layout flat parameter vector (n_entries * F,)."""
         if flat.numel() != self.table.numel():
             raise ConfigError(f"hash grid: expected {self.table.numel()} flat parameters, got {flat.numel()}")
         with torch.no_grad():
-            self.table.copy_(flat.reshape(self.n_entries, self.n_features_per_level).t())
+            self.table.copy_(flat.reshape(self.n_entries, self.n_features_per_level))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        table = state_dict.get(prefix + "table")
+        feature_major = (self.n_features_per_level, self.n_entries)
+        if table is not None and tuple(table.shape) == feature_major != tuple(self.table.shape):
+            state_dict[prefix + "table"] = table.t().contiguous()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (P, 3) in [0, 1]^3 -> features (P, L * F)."""
@@ -268,7 +276,7 @@ class HashGrid(ProgressiveLevelState, nn.Module):
             * axis_weights[:, 2, None, None, :, :]
         ).reshape(n_levels, 8, n_points)
 
-        corner_features = self.table.index_select(1, indices.reshape(-1))
+        corner_features = self.table.index_select(0, indices.reshape(-1)).t()  # (F, n * 8 * P)
         corner_features = corner_features.reshape(self.n_features_per_level, n_levels, 8, n_points)
         return (corner_features * weights).sum(dim=2)
 

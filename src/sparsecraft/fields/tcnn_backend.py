@@ -8,12 +8,15 @@ and ``HashGrid.load_flat_params()`` takes one back, so tables move between the b
 
 from __future__ import annotations
 
+import functools
 import importlib
+import logging
 
 import torch
 from torch import nn
 
 from sparsecraft.errors import ConfigError
+from sparsecraft.fields import fused_cpu
 from sparsecraft.fields.hash_grid import (
     HashGrid,
     ProgressiveLevelState,
@@ -23,7 +26,9 @@ from sparsecraft.fields.hash_grid import (
     tcnn_level_scales,
 )
 
-BACKENDS = ("auto", "torch", "tcnn")
+log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "torch", "fused", "tcnn")
 
 
 def import_tcnn():
@@ -108,17 +113,32 @@ def make_hash_grid(
 ) -> HashGrid | TcnnHashGrid:
     """Build a hash grid encoding with the given tcnn-style configuration.
 
-    backend: 'torch' (pure torch, any device), 'tcnn' (tiny-cuda-nn, CUDA only, error when unavailable) or
-    'auto' (tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else torch). ``device`` is
-    only a hint for 'auto'; the caller still moves the module where it belongs.
+    backend:
+    - 'torch': the pure-torch reference, any device;
+    - 'fused': the fused C++ encoder on the CPU (:mod:`sparsecraft.fields.fused_cpu`, built on first
+      use), the torch one for CUDA tensors and input gradients; ConfigError when it cannot be built;
+    - 'tcnn': tiny-cuda-nn, CUDA only, ConfigError when unavailable;
+    - 'auto': tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else fused, else torch
+      (with a warning that says why the fused encoder is missing).
+    ``device`` is only a hint for 'auto'; the caller still moves the module where it belongs.
     """
     key = str(backend).lower()
     if key not in BACKENDS:
         raise ConfigError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
     if key == "auto":
         on_cuda = device is not None and torch.device(device).type == "cuda"
-        key = "tcnn" if on_cuda and tcnn_available() else "torch"
-    grid_type = TcnnHashGrid if key == "tcnn" else HashGrid
+        if on_cuda and tcnn_available():
+            key = "tcnn"
+        else:
+            key = "fused" if fused_cpu.fused_extension() is not None else "torch"
+            if key == "torch":
+                _warn_fused_missing()
+    if key == "fused" and fused_cpu.fused_extension() is None:
+        raise ConfigError(
+            f"hash grid backend 'fused': the C++ extension cannot be built here "
+            f"({fused_cpu.fused_unavailable_reason()}); use model.sdf_field.backend=torch"
+        )
+    grid_type = {"tcnn": TcnnHashGrid, "fused": fused_cpu.FusedHashGrid, "torch": HashGrid}[key]
     return grid_type(
         n_levels=n_levels,
         n_features_per_level=n_features_per_level,
@@ -126,4 +146,13 @@ def make_hash_grid(
         base_resolution=base_resolution,
         finest_resolution=finest_resolution,
         active_levels=active_levels,
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def _warn_fused_missing() -> None:
+    log.warning(
+        "hash grid: the fused C++ encoder is not available (%s); using the pure-torch encoder, several "
+        "times slower on the CPU",
+        fused_cpu.fused_unavailable_reason(),
     )

@@ -29,7 +29,6 @@ import torch.nn.functional as F
 from sparsecraft.errors import MVSError
 from sparsecraft.mvs.planesweep import (
     DenseStereoConfig,
-    cpu_threads,
     fused_cloud,
     reference_windows,
     resized_intrinsics,
@@ -42,6 +41,7 @@ from sparsecraft.mvs.planesweep import (
     window_std,
 )
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
+from sparsecraft.threads import cpu_threads
 
 # (row, column) offsets of the neighbours whose planes a pixel tries: odd offsets, so all are of the other
 # checkerboard colour; near ones spread a plane smoothly, far ones jump over small bad patches.

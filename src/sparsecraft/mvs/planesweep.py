@@ -12,9 +12,7 @@ size and refined at full size. Depth maps are fused across views by ``sparsecraf
 from __future__ import annotations
 
 import math
-import os
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +20,7 @@ import torch.nn.functional as F
 
 from sparsecraft.errors import MVSError
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
+from sparsecraft.threads import cpu_threads
 
 # Windows whose weighted intensity variance is below this (intensities in [0, 1]) carry no texture to match.
 MIN_WINDOW_VARIANCE = 1e-5
@@ -719,28 +718,6 @@ def sweep_all_views(scene, cfg: PlaneSweepConfig) -> dict:
         "scene_to_camera": scene_to_camera,
         "timings": {k: round(v, 3) for k, v in timings.items()},
     }
-
-
-def idle_thread_count(wanted: int) -> int:
-    """``wanted`` capped to the number of cores the 1-minute load average leaves idle (at least 1)."""
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # not available on every platform
-        return wanted
-    idle = (os.cpu_count() or 1) - load
-    return max(1, min(wanted, math.floor(idle + 0.25)))
-
-
-@contextmanager
-def cpu_threads(num_threads: int | None):
-    """Run the block with ``num_threads`` torch CPU threads (None: torch's setting capped to the idle
-    cores), restoring the previous setting afterwards."""
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(num_threads or idle_thread_count(previous_threads))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:

@@ -24,12 +24,13 @@ from sparsecraft.render.composite import (
     accumulate_along_rays,
     composite_depth,
     composite_normals,
+    segment_starts,
     transmittance_weights,
 )
 from sparsecraft.render.marching import march_background, march_rays, ray_aabb_intersect
 from sparsecraft.render.occupancy import OccupancyGrid
 from sparsecraft.render.opacity import density_alpha, get_opacity_model
-from sparsecraft.render.rays import RayBundle
+from sparsecraft.render.rays import RayBundle, RaySamples
 
 SdfFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 ColorFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
@@ -61,6 +62,8 @@ def render_rays(
     background_color: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     max_samples_per_ray: int | None = None,
+    termination_threshold: float | None = None,
+    wave_steps: int = 64,
 ) -> dict[str, Any]:
     """Render R rays through the SDF foreground in [-radius, radius]^3 and an optional background.
 
@@ -74,6 +77,12 @@ def render_rays(
     count), num_samples_foreground, num_samples_background; per foreground sample (S = the foreground
     count): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf (S,),
     sample_weights (S,), sample_alpha (S,), plus the extra colour outputs.
+
+    ``termination_threshold`` (evaluation, no autograd): shade the foreground in waves of
+    ``wave_steps`` samples per ray and stop a ray once its transmittance is below the threshold, so the
+    samples behind a surface are never evaluated. A pixel then differs from the full render by at most
+    the threshold (times its colour); the per-sample outputs are left out and num_samples_foreground
+    counts the samples evaluated.
     """
     n_rays = origins.shape[0]
     device, dtype = origins.device, origins.dtype
@@ -93,7 +102,15 @@ def render_rays(
     )
     n_fg = len(samples)
     out: dict[str, Any] = {"ray_indices": samples.ray_indices}
-    if n_fg > 0:
+    if n_fg > 0 and termination_threshold is not None:
+        shaded = shade_in_waves(
+            samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio,
+            termination_threshold, wave_steps,
+        )  # fmt: skip
+        rgb_foreground, opacity, depth, normal, n_fg = shaded
+        sdf = gradients = alpha = weights = None
+        out["ray_indices"] = samples.ray_indices.new_zeros(0)
+    elif n_fg > 0:
         sample_directions = samples.directions(bundle)
         sdf, gradients, features = sdf_fn(samples.positions(bundle))
         sdf = sdf.reshape(-1)
@@ -156,6 +173,71 @@ def render_rays(
         num_samples_background=n_bg,
     )
     return out
+
+
+@torch.no_grad()
+def shade_in_waves(
+    samples,
+    bundle: RayBundle,
+    sdf_fn: SdfFn,
+    color_fn: ColorFn,
+    alpha_fn,
+    inv_s: torch.Tensor | float,
+    cos_anneal_ratio: float,
+    threshold: float,
+    wave_steps: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Foreground compositing with early ray termination; the evaluation counterpart of render_rays.
+
+    Wave k shades samples [k * wave_steps, (k + 1) * wave_steps) of every ray whose transmittance
+    before the wave is still above ``threshold``; each wave's weights are its own segmented
+    transmittance times the carried one, which equals the full product. Returns rgb (R, 3), opacity
+    (R,), depth (R,), normal (R, 3) and the number of samples shaded.
+    """
+    if wave_steps < 1:
+        raise ValueError(f"wave_steps must be >= 1, got {wave_steps}")
+    n_rays = samples.n_rays
+    ray_indices = samples.ray_indices
+    rank = torch.arange(len(samples), device=ray_indices.device) - segment_starts(ray_indices, n_rays)
+    dtype = samples.t_starts.dtype
+    carried = torch.ones(n_rays, device=ray_indices.device, dtype=dtype)
+    rgb = torch.zeros((n_rays, 3), device=ray_indices.device, dtype=dtype)
+    opacity = torch.zeros(n_rays, device=ray_indices.device, dtype=dtype)
+    depth = torch.zeros(n_rays, device=ray_indices.device, dtype=dtype)
+    normal_sum = torch.zeros((n_rays, 3), device=ray_indices.device, dtype=dtype)
+    shaded = 0
+    wave_of_sample = torch.div(rank, wave_steps, rounding_mode="floor")
+    for wave in range(int(wave_of_sample.max()) + 1):
+        alive = carried > threshold
+        selected = torch.nonzero((wave_of_sample == wave) & alive[ray_indices]).squeeze(1)
+        if selected.numel() == 0:
+            if not bool(alive.any()):
+                break
+            continue
+        shaded += selected.numel()
+        wave_samples = RaySamples(
+            ray_indices[selected], samples.t_starts[selected], samples.t_ends[selected], n_rays
+        )
+        rays = wave_samples.ray_indices
+        directions = wave_samples.directions(bundle)
+        sdf, gradients, features = sdf_fn(wave_samples.positions(bundle))
+        normals = F.normalize(gradients, dim=-1, eps=1e-12)
+        cos = (directions * normals).sum(dim=-1)
+        alpha = alpha_fn(sdf.reshape(-1), cos, wave_samples.deltas, inv_s, cos_anneal_ratio)
+        local_weights, _ = transmittance_weights(alpha, rays, n_rays)
+        weights = local_weights * carried[rays]
+        colours = color_fn(features, directions, normals)
+        rgb += accumulate_along_rays(weights, colours["rgb"], rays, n_rays)
+        opacity += accumulate_along_rays(weights, None, rays, n_rays)[:, 0]
+        depth += composite_depth(weights, wave_samples.midpoints, rays, n_rays)
+        normal_sum += accumulate_along_rays(weights, normals, rays, n_rays)
+        # The wave's total transmittance per ray; an opaque sample (alpha = 1) stops its ray exactly.
+        clear = torch.ones(n_rays, device=rays.device, dtype=dtype).scatter_reduce_(
+            0, rays, (1.0 - alpha).to(dtype), reduce="prod"
+        )
+        carried = carried * clear
+    normal = F.normalize(normal_sum, dim=-1, eps=1e-12)
+    return rgb, opacity, depth, normal, shaded
 
 
 @torch.no_grad()
