@@ -11,6 +11,8 @@ defaults:
   - hydra: default
   - ablation: full
   - debug: null
+  # Sizes for the machine at hand, applied on top of the experiment: preset=cpu (conf/preset/).
+  - preset: null
   - _self_
 
 # Names the output folder outputs/<name>/<overrides>.

@@ -147,3 +147,61 @@ def test_launcher_configs_compose(launcher, target):
     )
     cfg = compose_with(["+experiment=demo", f"hydra/launcher={launcher}"])
     assert target in cfg.hydra.launcher._target_.lower()
+
+
+def overlaid(overrides):
+    """The config a run trains with: composition, then the debug / preset overlays and user values."""
+    from sparsecraft.config import apply_overlays
+
+    cfg = compose_with(overrides)
+    choices = dict(cfg.hydra.runtime.choices)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return apply_overlays(
+            cfg, choices, overrides, lambda plain: compose(config_name="config", overrides=plain)
+        )
+
+
+def level_completion_fraction(cfg, levels_key, schedule):
+    return schedule.update_steps * OmegaConf.select(cfg, levels_key) / cfg.trainer.max_steps
+
+
+def test_cpu_preset_rescales_the_whole_schedule_to_its_step_count():
+    official = compose_with(["+experiment=dtu_3view", "data.root=x"])
+    cpu = overlaid(["+experiment=dtu_3view", "preset=cpu", "data.root=x"])
+    assert cpu.trainer.max_steps == 2000 and cpu.model.sdf_field.n_levels == 16
+    ratio = cpu.trainer.max_steps / official.trainer.max_steps
+    assert cpu.system.lr_schedule.constant_steps == official.system.lr_schedule.constant_steps * ratio
+    assert cpu.system.losses.specular.start_step == official.system.losses.specular.start_step * ratio
+    assert (
+        cpu.callbacks.progressive.pool_every_n_steps
+        == official.callbacks.progressive.pool_every_n_steps * ratio
+    )
+    assert cpu.trainer.val_check_interval == official.trainer.val_check_interval * ratio
+    for levels_key, name in (
+        ("model.sdf_field.n_levels", "sdf_levels"),
+        ("model.background_field.n_levels", "background_levels"),
+    ):
+        before = level_completion_fraction(official, levels_key, official.callbacks.progressive[name])
+        after = level_completion_fraction(cpu, levels_key, cpu.callbacks.progressive[name])
+        assert after == pytest.approx(before), name
+    # Ramps tied to the last step follow by interpolation.
+    assert cpu.system.losses.taylor_q.end_step == cpu.trainer.max_steps
+
+
+def test_cpu_preset_keeps_switched_off_parts_off_and_user_values_win():
+    blender = overlaid(["+experiment=blender_3view", "preset=cpu", "data.root=x"])
+    assert blender.model.background_field is None
+    chosen = overlaid(
+        ["+experiment=dtu_nvs_3view", "preset=cpu", "data.root=x", "trainer.max_steps=1000",
+         "callbacks.progressive.sdf_levels.update_steps=7", "model.sdf_field.n_levels=12"]
+    )  # fmt: skip
+    assert chosen.trainer.max_steps == 1000 and chosen.model.sdf_field.n_levels == 12
+    assert chosen.callbacks.progressive.sdf_levels.update_steps == 7
+    # The schedule follows the user's step count, not the preset's.
+    assert chosen.system.lr_schedule.constant_steps == 2000 * 1000 // 4000
+
+
+def test_debug_overlay_does_not_override_the_users_values():
+    cfg = overlaid(["+experiment=demo", "debug=fast", "trainer.max_steps=35", "mvs.min_points=12345"])
+    assert cfg.trainer.max_steps == 35 and cfg.mvs.min_points == 12345
+    assert overlaid(["+experiment=demo", "debug=fast"]).trainer.max_steps == 20

@@ -87,7 +87,7 @@ def _encode_with(grid: FusedHashGrid, table: torch.Tensor, points: torch.Tensor)
 def test_input_gradients_take_the_reference_path_and_agree():
     reference, fused = twin_grids(MIXED)
     points = sample_points(200).requires_grad_(True)
-    assert not fused.uses_fused_path(points)
+    assert fused.fused_kernel(points) is None
     (grad_fused,) = torch.autograd.grad(fused(points).sum(), points, create_graph=True)
     (grad_reference,) = torch.autograd.grad(reference(points).sum(), points, create_graph=True)
     torch.testing.assert_close(grad_fused, grad_reference)
@@ -109,3 +109,15 @@ def test_factory_picks_fused_on_the_cpu_and_names_the_backend_errors():
     assert type(make_hash_grid("torch", n_levels=4, log2_hashmap_size=10)) is HashGrid
     with pytest.raises(ConfigError, match="backend"):
         make_hash_grid("numba")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the Triton kernels)")
+def test_fused_grid_on_cuda_runs_triton_and_matches_torch():
+    reference, fused = (grid.cuda() for grid in twin_grids(DEMO))
+    points = sample_points(20000).cuda()
+    assert fused.fused_kernel(points) == "triton"
+    upstream = torch.randn(points.shape[0], reference.output_dim, device="cuda")
+    expected_out, expected_grad = values_and_table_gradients(reference, points, upstream)
+    out, grad = values_and_table_gradients(fused, points, upstream)
+    torch.testing.assert_close(out, expected_out, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-4 * float(expected_grad.abs().max()))

@@ -1,6 +1,7 @@
 # @package _global_
 # A few steps on a tiny synthetic scene: checks that everything runs end to end. Applied after the
-# experiment (see sparsecraft.config.apply_debug_preset), so `+experiment=X debug=fast` is fast.
+# experiment (see sparsecraft.config.merge_overlay), so `+experiment=X debug=fast` is fast; values
+# given on the command line still win.
 defaults:
   - override /logger: none
 data:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -32,18 +33,128 @@ def register_resolvers() -> None:
 register_resolvers()
 
 
-def apply_debug_preset(cfg, choice: str | None):
-    """Merge the chosen ``conf/debug/<choice>.yaml`` once more on top of the composed config.
+# Settings counted in training steps that together make a run's schedule; preset=cpu rescales them all
+# with trainer.max_steps, so that a shorter run keeps the shape of the experiment's schedule.
+SCHEDULE_STEP_KEYS = (
+    "trainer.val_check_interval",
+    "callbacks.checkpoint.every_n_train_steps",
+    "callbacks.progressive.sdf_levels.update_steps",
+    "callbacks.progressive.sdf_levels.start_step",
+    "callbacks.progressive.background_levels.update_steps",
+    "callbacks.progressive.background_levels.start_step",
+    "callbacks.progressive.pool_every_n_steps",
+    "callbacks.occupancy.warmup_steps",
+    "system.lr_schedule.constant_steps",
+    "system.lr_schedule.warmup_steps",
+    "system.cos_anneal_steps",
+)
+# Per-level steps also follow the level count, so that the last level arrives at the same fraction.
+LEVEL_STEP_KEYS = {
+    "callbacks.progressive.sdf_levels.update_steps": "model.sdf_field.n_levels",
+    "callbacks.progressive.background_levels.update_steps": "model.background_field.n_levels",
+}
 
-    ``+experiment=NAME`` is appended after every default, so it would otherwise override the debug
-    preset; debug presets are meant to win (``+experiment=demo debug=fast`` must be fast).
+
+def user_value_overrides(task_overrides: list[str], group_names: set[str]) -> list[str]:
+    """The command line's ``key=value`` overrides (group choices and deletions left out), as a dotlist."""
+    values = []
+    for override in task_overrides:
+        key, separator, _ = override.partition("=")
+        key = key.lstrip("+")
+        if not separator or key.startswith("~") or key in group_names or key.startswith("hydra."):
+            continue
+        values.append(override.lstrip("+"))
+    return values
+
+
+def merge_overlay(cfg, group: str, choice: str | None, user_overrides: list[str]):
+    """Merge ``conf/<group>/<choice>.yaml`` on top of the composed config, then the user's own
+    command-line values once more, so that they win over the overlay.
+
+    ``+experiment=NAME`` is appended after every default, so it would otherwise override a debug or
+    preset overlay; overlays are meant to win over the experiment (``+experiment=X debug=fast`` is
+    fast), and the user over both (``debug=fast trainer.max_steps=50`` trains 50 steps).
     """
     if not choice:
         return cfg
-    preset = OmegaConf.load(CONFIG_DIR / "debug" / f"{choice}.yaml")
-    preset.pop("defaults", None)
+    overlay = OmegaConf.load(CONFIG_DIR / group / f"{choice}.yaml")
+    overlay.pop("defaults", None)
+    _drop_sections_disabled_in(cfg, overlay)
+    return merge_values(cfg, overlay, OmegaConf.from_dotlist(user_overrides))
+
+
+def _drop_sections_disabled_in(cfg, overlay, prefix: str = "") -> None:
+    """Remove from ``overlay`` the sections that ``cfg`` sets to null (an experiment without a
+    background field): an overlay sizes what the experiment has, it does not switch parts back on."""
+    for key in list(overlay.keys()):
+        path = f"{prefix}{key}"
+        if not OmegaConf.is_dict(overlay[key]):
+            continue
+        current = OmegaConf.select(cfg, path, default="__absent__")
+        if current is None:
+            del overlay[key]
+        elif current != "__absent__":
+            _drop_sections_disabled_in(cfg, overlay[key], f"{path}.")
+
+
+def merge_values(cfg, *others):
+    """OmegaConf.merge that may add keys to a struct config and keeps it struct."""
     struct = OmegaConf.is_struct(cfg)
     OmegaConf.set_struct(cfg, False)
-    merged = OmegaConf.merge(cfg, preset)
+    merged = OmegaConf.merge(cfg, *others)
     OmegaConf.set_struct(merged, struct)
     return merged
+
+
+def scale_schedule(cfg, experiment_max_steps: int, experiment_levels: dict[str, int | None]):
+    """Rescale every step-valued schedule setting from the experiment's ``experiment_max_steps`` to
+    ``cfg.trainer.max_steps`` (and per-level steps from the experiment's level counts to cfg's).
+    Interpolated values (``${trainer.max_steps}``) follow by themselves and are left alone."""
+    ratio = int(cfg.trainer.max_steps) / int(experiment_max_steps)
+    struct = OmegaConf.is_struct(cfg)
+    OmegaConf.set_struct(cfg, False)
+    terms = cfg.get("system", {}).get("losses") or {}
+    keys = list(SCHEDULE_STEP_KEYS) + [f"system.losses.{name}.start_step" for name in terms]
+    for key in keys:
+        parent_key, _, leaf = key.rpartition(".")
+        parent = OmegaConf.select(cfg, parent_key)
+        if parent is None or leaf not in parent or OmegaConf.is_interpolation(parent, leaf):
+            continue
+        value = parent[leaf]
+        if not isinstance(value, int) or isinstance(value, bool) or value == 0:
+            continue
+        factor = ratio
+        levels_key = LEVEL_STEP_KEYS.get(key)
+        if levels_key is not None and experiment_levels.get(levels_key):
+            factor *= experiment_levels[levels_key] / int(OmegaConf.select(cfg, levels_key))
+        parent[leaf] = max(1, round(value * factor))
+    OmegaConf.set_struct(cfg, struct)
+    return cfg
+
+
+OVERLAY_GROUPS = ("debug", "preset")
+
+
+def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experiment: Callable):
+    """The debug and preset overlays on top of the composed experiment, then the user's own values.
+
+    choices: Hydra's group choices; task_overrides: the command line's overrides; compose_experiment:
+    overrides -> composed config (Hydra's compose). A preset (``preset=cpu``) also rescales the
+    experiment's step-valued schedule to its step count; the experiment's own step and level counts
+    come from composing the same group choices without overlays and without the user's values.
+    """
+    groups = set(choices)
+    user = user_value_overrides(task_overrides, groups)
+    cfg = merge_overlay(cfg, "debug", choices.get("debug"), user)
+    preset = choices.get("preset")
+    if not preset:
+        return cfg
+    plain_choices = [
+        o for o in task_overrides if o.partition("=")[0].lstrip("+") in groups - set(OVERLAY_GROUPS)
+    ]
+    experiment = compose_experiment(plain_choices)
+    levels = {key: OmegaConf.select(experiment, key) for key in LEVEL_STEP_KEYS.values()}
+    # The user's values count for the step count the schedule is scaled to, and win after the scaling.
+    cfg = merge_overlay(cfg, "preset", preset, user)
+    cfg = scale_schedule(cfg, int(experiment.trainer.max_steps), levels)
+    return merge_values(cfg, OmegaConf.from_dotlist(user))

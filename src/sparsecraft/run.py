@@ -17,7 +17,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sparsecraft.config import CONFIG_DIR, apply_debug_preset
+from sparsecraft.config import CONFIG_DIR, apply_overlays
 from sparsecraft.errors import CheckpointError, ConfigError, SparseCraftError
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.threads import cpu_threads
@@ -180,10 +180,16 @@ def print_summary(metrics: dict, output_dir: Path) -> None:
 
 
 def train(cfg: DictConfig) -> dict:
+    from hydra import compose
     from hydra.core.hydra_config import HydraConfig
 
     hydra_config = HydraConfig.get()
-    cfg = apply_debug_preset(cfg, hydra_config.runtime.choices.get("debug"))
+    cfg = apply_overlays(
+        cfg,
+        dict(hydra_config.runtime.choices),
+        list(hydra_config.overrides.task),
+        lambda overrides: compose(config_name="config", overrides=overrides),
+    )
     with cpu_threads(cfg.get("num_threads")):
         log.info("torch CPU threads: %d", torch.get_num_threads())
         return _train(cfg, hydra_config)

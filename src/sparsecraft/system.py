@@ -162,18 +162,19 @@ class SparseCraftSystem(L.LightningModule):
             terms.update(self.cue_losses(weights))
 
         loss = sum(weights[name] * value for name, value in terms.items())
-        for name, value in terms.items():
-            self.log(f"train/{name}", value.detach(), on_step=True)
         self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
-        self.log(
-            "train/psnr", -10 * torch.log10(((out["rgb"] - rays["rgb"]) ** 2).mean().detach()), prog_bar=True
-        )
-        self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
-        self.log("train/num_rays", float(self.train_num_rays), on_step=True)
-        self.log("train/num_samples", float(out["num_samples"]), on_step=True)
-        self.log(
-            "train/occupied_fraction", float(self.model.occupancy_grid.occupied_fraction()), on_step=True
-        )
+        # The other scalars only on the steps the logger writes: each self.log costs ~0.1 ms of Python,
+        # a few percent of a CPU step.
+        if step % self.trainer.log_every_n_steps == 0:
+            for name, value in terms.items():
+                self.log(f"train/{name}", value.detach(), on_step=True)
+            psnr = -10 * torch.log10(((out["rgb"] - rays["rgb"]) ** 2).mean().detach())
+            self.log("train/psnr", psnr, prog_bar=True)
+            self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
+            self.log("train/num_rays", float(self.train_num_rays), on_step=True)
+            self.log("train/num_samples", float(out["num_samples"]), on_step=True)
+            occupied = float(self.model.occupancy_grid.occupied_fraction())
+            self.log("train/occupied_fraction", occupied, on_step=True)
 
         if self.rays.dynamic:
             # num_samples counts foreground and background samples, like the target.

@@ -20,6 +20,7 @@ from types import ModuleType
 
 import torch
 
+from sparsecraft.fields import fused_triton
 from sparsecraft.fields.hash_grid import HashGrid
 
 log = logging.getLogger(__name__)
@@ -62,64 +63,99 @@ def fused_unavailable_reason() -> str:
 
 
 class _FusedEncode(torch.autograd.Function):
-    """points (P, 3), table (N, F) -> (P, L * F); differentiable in the table only."""
+    """points (P, 3), table (N, F) -> (P, L * F); differentiable in the table only.
+
+    ``on_triton`` picks the Triton kernels (CUDA tensors, or Triton's interpreter) over the C++ ones.
+    """
 
     @staticmethod
-    def forward(ctx, points, table, grid: FusedHashGrid, n_levels: int):
-        layout = grid.cpu_layout
+    def forward(ctx, points, table, layout: tuple, n_levels: int, on_triton: bool):
         ctx.save_for_backward(points)
-        ctx.grid_layout = layout
-        ctx.n_entries = table.shape[0]
-        ctx.n_levels = n_levels
+        ctx.grid_layout, ctx.n_entries = layout, table.shape[0]
+        ctx.n_levels, ctx.on_triton = n_levels, on_triton
+        if on_triton:
+            return fused_triton.triton_forward(points, table, layout, n_levels)
         return fused_extension().forward(points, table, *layout, n_levels)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         (points,) = ctx.saved_tensors
-        grad_table = fused_extension().backward(
-            grad_out, points, ctx.n_entries, *ctx.grid_layout, ctx.n_levels
-        )
-        return None, grad_table, None, None
+        arguments = (grad_out, points, ctx.n_entries, ctx.grid_layout, ctx.n_levels)
+        if ctx.on_triton:
+            grad_table = fused_triton.triton_backward(*arguments)
+        else:
+            grad_out, points, n_entries, layout, n_levels = arguments
+            grad_table = fused_extension().backward(grad_out, points, n_entries, *layout, n_levels)
+        return None, grad_table, None, None, None
+
+
+def fused_available() -> bool:
+    """Whether either fused encoder can run here: the C++ one (CPU) or the Triton one (CUDA)."""
+    return fused_extension() is not None or (
+        torch.cuda.is_available() and not fused_triton.triton_unavailable_reason()
+    )
 
 
 class FusedHashGrid(HashGrid):
-    """:class:`HashGrid` with the fused C++ encoder on the CPU; same parameters, buffers and checkpoints.
+    """:class:`HashGrid` with fused encoders; same parameters, buffers and checkpoints.
 
-    Calls the extension for float32 / float64 CPU inputs that need no gradient themselves (ray samples
-    in the finite-difference mode, mesh export, rendering). Input gradients (``gradient_mode=autograd``,
-    which needs the encoder twice differentiable) and CUDA tensors take the torch encoder this class
-    inherits, which computes the same function.
+    Inputs that need no gradient themselves (ray samples in the finite-difference mode, mesh export,
+    rendering) go to the C++ extension on the CPU (float32 / float64) and to the Triton kernels on
+    CUDA (float32). Input gradients (``gradient_mode=autograd``, which needs the encoder twice
+    differentiable), other dtypes, and a device whose fused encoder is missing take the torch encoder
+    this class inherits, which computes the same function.
     """
 
     def __init__(self, *args, **kwargs) -> None:
-        if fused_extension() is None:
-            raise RuntimeError(f"fused CPU hash grid is not available: {fused_unavailable_reason()}")
         super().__init__(*args, **kwargs)
-        resolutions = [int(r) for r in self.level_resolutions]
-        self.cpu_layout = (
-            torch.tensor(self.level_scales.tolist(), dtype=torch.float64),
-            torch.tensor(resolutions, dtype=torch.int64),
-            torch.tensor(self.level_offsets, dtype=torch.int64),
-            torch.tensor(self.level_table_sizes, dtype=torch.int64),
+        scales = self.level_scales.tolist()
+        self._layouts: dict[tuple[str, bool], tuple] = {}
+        self._layout_values = (
+            scales,
+            [int(r) for r in self.level_resolutions],
+            list(self.level_offsets),
+            list(self.level_table_sizes),
             self.n_dense_levels,
         )
 
-    def uses_fused_path(self, x: torch.Tensor) -> bool:
-        return (
-            x.device.type == "cpu"
-            and self.table.device.type == "cpu"
-            and x.dtype == self.table.dtype
-            and x.dtype in (torch.float32, torch.float64)
-            and not (x.requires_grad and torch.is_grad_enabled())
-        )
+    def layout(self, device: torch.device, for_triton: bool) -> tuple:
+        """(scales, resolutions, offsets, sizes, n_dense) as tensors for one kernel family, cached."""
+        key = (str(device), for_triton)
+        if key not in self._layouts:
+            scales, resolutions, offsets, sizes, n_dense = self._layout_values
+            scale_dtype = torch.float32 if for_triton else torch.float64
+            self._layouts[key] = (
+                torch.tensor(scales, dtype=scale_dtype, device=device),
+                torch.tensor(resolutions, dtype=torch.int64, device=device),
+                torch.tensor(offsets, dtype=torch.int64, device=device),
+                torch.tensor(sizes, dtype=torch.int64, device=device),
+                n_dense,
+            )
+        return self._layouts[key]
+
+    def fused_kernel(self, x: torch.Tensor) -> str | None:
+        """'cpu', 'triton' or None (the torch encoder) for this input."""
+        if x.ndim != 2 or x.shape[-1] != 3 or x.dtype != self.table.dtype or x.device != self.table.device:
+            return None
+        if x.requires_grad and torch.is_grad_enabled():
+            return None
+        if fused_triton.triton_usable(x):
+            return "triton"
+        on_cpu = x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+        if on_cpu and fused_extension() is not None:
+            return "cpu"
+        return None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (P, 3) in [0, 1]^3 -> features (P, L * F), as :meth:`HashGrid.forward`."""
-        if x.ndim != 2 or x.shape[-1] != 3 or not self.uses_fused_path(x):
+        kernel = self.fused_kernel(x)
+        if kernel is None:
             return super().forward(x)
         n_compute = self._n_active if self.skip_inactive_levels else self.n_levels
-        encoded = _FusedEncode.apply(x.contiguous(), self.table, self, n_compute)
+        on_triton = kernel == "triton"
+        layout = self.layout(x.device, on_triton)
+        encoded = _FusedEncode.apply(x.contiguous(), self.table, layout, n_compute, on_triton)
         if not self.skip_inactive_levels:
             encoded = encoded * self.level_mask(self.table.dtype)
         return encoded

@@ -115,11 +115,11 @@ def make_hash_grid(
 
     backend:
     - 'torch': the pure-torch reference, any device;
-    - 'fused': the fused C++ encoder on the CPU (:mod:`sparsecraft.fields.fused_cpu`, built on first
-      use), the torch one for CUDA tensors and input gradients; ConfigError when it cannot be built;
+    - 'fused': the fused encoders (:mod:`sparsecraft.fields.fused_cpu`): C++ on the CPU (built on
+      first use), Triton on CUDA, torch for input gradients; ConfigError when neither can run here;
     - 'tcnn': tiny-cuda-nn, CUDA only, ConfigError when unavailable;
     - 'auto': tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else fused, else torch
-      (with a warning that says why the fused encoder is missing).
+      (with a warning that says why the fused CPU encoder is missing).
     ``device`` is only a hint for 'auto'; the caller still moves the module where it belongs.
     """
     key = str(backend).lower()
@@ -130,13 +130,14 @@ def make_hash_grid(
         if on_cuda and tcnn_available():
             key = "tcnn"
         else:
-            key = "fused" if fused_cpu.fused_extension() is not None else "torch"
-            if key == "torch":
-                _warn_fused_missing()
-    if key == "fused" and fused_cpu.fused_extension() is None:
+            key = "fused" if fused_cpu.fused_available() else "torch"
+        if fused_cpu.fused_extension() is None:
+            _warn_fused_missing()
+    if key == "fused" and not fused_cpu.fused_available():
         raise ConfigError(
             f"hash grid backend 'fused': the C++ extension cannot be built here "
-            f"({fused_cpu.fused_unavailable_reason()}); use model.sdf_field.backend=torch"
+            f"({fused_cpu.fused_unavailable_reason()}) and there is no CUDA device with Triton; "
+            f"use model.sdf_field.backend=torch"
         )
     grid_type = {"tcnn": TcnnHashGrid, "fused": fused_cpu.FusedHashGrid, "torch": HashGrid}[key]
     return grid_type(

@@ -1,0 +1,391 @@
+"""Speed benchmark (issue 14): every figure next to its baseline, measured in the same run.
+
+    python experiments/bench_speed.py            # everything (about 15 minutes on 2 idle cores)
+    python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval
+
+Sections:
+- encoder: hash-grid forward + backward (M points/s), pure torch against the fused C++ encoder, at the
+  demo config (12 levels, 2^16) and the DTU config (32 levels, 2^19), 2^17 uniform points;
+- train: training steps/s in process (steps after a warm-up), the path before issue 14 (torch encoder,
+  unfused AdamW) against today's defaults, at the demo config and the official DTU network, both on
+  the built-in scene; the official network with all 32 levels active (its steady state);
+- demo: ``python -m sparsecraft.run +experiment=demo`` end to end: the code of the last commit before
+  issue 14 (a git worktree, run with this venv), today's code with the torch encoder and unfused
+  AdamW, and today's defaults: wall time and quality (Chamfer, PSNR);
+- eval: with the demo run's checkpoint: one 400x300 test view (every ray shaded, chunks of 2048, as
+  before; and with early termination, chunks of 8192) and mesh export (the old two full passes at
+  256^3; the culled passes at 256^3 and 512^3).
+
+Threads: 2 everywhere (``num_threads=2``), so that rows compare like with like; run it on an idle
+machine. Results: ``experiments/results/speed.json`` and ``speed.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sparsecraft.scene.io import atomic_write_text
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+RUNS = ROOT / "outputs" / "benchmarks" / "speed"
+THREADS = 2
+BEFORE = [
+    "model.sdf_field.backend=torch",
+    "model.background_field.backend=torch",
+    "system.optimizer.fused=false",
+]
+DEMO_BEFORE = ["model.sdf_field.backend=torch", "system.optimizer.fused=false"]
+ENCODER_CONFIGS = {
+    "demo (12 levels, 2^16)": dict(
+        n_levels=12, log2_hashmap_size=16, base_resolution=16, finest_resolution=512
+    ),
+    "DTU (32 levels, 2^19)": dict(),
+}
+
+
+def best_of(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return min(times)
+
+
+def bench_encoder() -> list[dict]:
+    from sparsecraft.fields import HashGrid
+    from sparsecraft.fields.fused_cpu import FusedHashGrid
+
+    rows = []
+    points = torch.rand(1 << 17, 3, generator=torch.Generator().manual_seed(0))
+    for name, config in ENCODER_CONFIGS.items():
+        row = {"config": name, "points": points.shape[0]}
+        for label, grid_type in (("torch", HashGrid), ("fused", FusedHashGrid)):
+            grid = grid_type(**config)
+
+            def step(grid=grid):
+                grid.table.grad = None
+                grid(points).sum().backward()
+
+            step()
+            row[f"{label}_mpts_per_s"] = round(points.shape[0] / best_of(step, 5) / 1e6, 3)
+        row["speed_up"] = round(row["fused_mpts_per_s"] / row["torch_mpts_per_s"], 2)
+        print(f"encoder {name}: {row}", flush=True)
+        rows.append(row)
+    return rows
+
+
+def in_process_steps_per_s(overrides: list[str], warmup: int, measured: int) -> float:
+    """Lightning fit of ``warmup + measured`` steps (no logger, checkpoints, exports or renders);
+    steps/s over the last ``measured``."""
+    import lightning as L
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from sparsecraft.config import CONFIG_DIR
+    from sparsecraft.run import build
+
+    quiet = [
+        "logger=none",
+        "callbacks.mesh_export=null",
+        "callbacks.checkpoint=null",
+        "callbacks.validation_images=null",
+        "callbacks.test_renders=null",
+        "callbacks.lr_monitor=null",
+        f"trainer.max_steps={warmup + measured}",
+        "trainer.val_check_interval=100000",
+        "callbacks.progress_bar=null",
+        "+trainer.enable_progress_bar=false",
+    ]
+    with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=overrides + quiet)
+    OmegaConf.set_struct(cfg, False)
+    cfg.paths.output_dir = str(RUNS / "in_process")
+
+    class StepTimer(L.Callback):
+        started = finished = None
+
+        def on_train_batch_start(self, trainer, *args):
+            if trainer.global_step == warmup:
+                self.started = time.perf_counter()
+
+        def on_train_batch_end(self, trainer, *args):
+            if trainer.global_step == warmup + measured:
+                self.finished = time.perf_counter()
+
+    L.seed_everything(0, verbose=False)
+    datamodule, system, trainer, _ = build(cfg)
+    timer = StepTimer()
+    trainer.callbacks.append(timer)
+    trainer.fit(system, datamodule=datamodule)
+    return measured / (timer.finished - timer.started), system.model, datamodule
+
+
+def render_seconds(model, scene, height: int, width: int, chunk: int, termination: float | None) -> float:
+    """Wall time of one evaluation render of the first view of ``scene`` at height x width."""
+    from sparsecraft.mvs.planesweep import resized_intrinsics
+    from sparsecraft.scene.cameras import image_rays
+
+    intrinsics = resized_intrinsics(scene.intrinsics[0], (height, width), (scene.height, scene.width))
+    origins, directions = image_rays(intrinsics, scene.scene_to_camera[0], height, width)
+    model.eval_chunk, model.eval_termination = chunk, termination
+    started = time.perf_counter()
+    model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
+    return time.perf_counter() - started
+
+
+def bench_train() -> list[dict]:
+    cases = {
+        "demo network, built-in scene (steps 200-300)": (["+experiment=demo"], DEMO_BEFORE, 200, 100),
+        "official DTU network, built-in scene, 32 levels": (
+            [
+                "callbacks.progressive.sdf_levels.start_level=32",
+                "callbacks.progressive.background_levels.start_level=16",
+                "data.scene_loader.width=400",
+                "data.scene_loader.height=300",
+            ],
+            BEFORE,
+            3,
+            6,
+        ),
+    }
+    rows = []
+    for name, (overrides, before, warmup, measured) in cases.items():
+        row = {"case": name}
+        row["before_steps_per_s"] = round(in_process_steps_per_s(overrides + before, warmup, measured)[0], 3)
+        now, model, datamodule = in_process_steps_per_s(overrides, warmup, measured)
+        row["now_steps_per_s"] = round(now, 3)
+        row["speed_up"] = round(row["now_steps_per_s"] / row["before_steps_per_s"], 2)
+        if "official" in name:
+            # The network after its few steps: its occupancy grid is the sphere-init shell, an object
+            # that covers ~3% of the grid (a clean object; real scans occupy more early in training).
+            model.eval()
+            scene = datamodule.val_scene
+            with torch_encoders(model):
+                row["view_400x300_before_s"] = round(render_seconds(model, scene, 300, 400, 2048, None), 1)
+            row["view_400x300_now_s"] = round(render_seconds(model, scene, 300, 400, 8192, 1e-4), 1)
+        print(f"train {name}: {row}", flush=True)
+        rows.append(row)
+    return rows
+
+
+# The last commit before issue 14's work: its demo is the "today" of the issue's speed targets.
+BASELINE_COMMIT = "e7e2777"
+
+
+def baseline_tree() -> Path:
+    """A worktree of BASELINE_COMMIT under outputs/ (created once), run with this venv."""
+    tree = RUNS / f"tree_{BASELINE_COMMIT}"
+    if not (tree / "src" / "sparsecraft").is_dir():
+        tree.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(tree), BASELINE_COMMIT], cwd=ROOT, check=True
+        )
+    return tree
+
+
+def run_demo(label: str, extra: list[str], tree: Path = ROOT) -> dict:
+    run_dir = RUNS / f"demo_{label}"
+    threads = [f"num_threads={THREADS}"] if tree == ROOT else []  # the baseline has no such key
+    command = [
+        sys.executable, "-m", "sparsecraft.run", "+experiment=demo", *threads,
+        f"hydra.run.dir={run_dir}", "resume=false", *extra,
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
+    started = time.time()
+    result = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
+    wall = time.time() - started
+    if result.returncode != 0:
+        raise RuntimeError(f"demo ({label}) failed:\n{result.stderr[-3000:]}")
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    row = {
+        "run": label,
+        "overrides": " ".join(extra),
+        "wall_s": round(wall, 1),
+        "fit_s": round(metrics["time/fit_s"], 1),
+        "steps_per_s": round(metrics["global_step"] / metrics["time/fit_s"], 2),
+        "test_s": round(metrics["time/test_s"], 1),
+        "chamfer": metrics.get("mesh/overall"),
+        "psnr": metrics.get("test/psnr"),
+        "run_dir": str(run_dir),
+    }
+    print(f"demo {label}: {row}", flush=True)
+    return row
+
+
+def bench_demo() -> list[dict]:
+    return [
+        run_demo(f"commit_{BASELINE_COMMIT}", [], baseline_tree()),
+        run_demo("before", DEMO_BEFORE),
+        run_demo("now", []),
+    ]
+
+
+def test_scene(run_dir: Path):
+    """The test scene of a finished run (its config's data section, without cues)."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    datamodule = instantiate(cfg.data, cues=None)
+    datamodule.setup("test")
+    return datamodule.test_scene
+
+
+def old_mesh_passes(sdf_fn, radius: float, resolution: int):
+    """Mesh export as it was before issue 14: the whole cube, then the bounding box, both in full."""
+    from sparsecraft.export.mesh import marching_cubes_blocks
+
+    lower, upper = np.full(3, -radius), np.full(3, radius)
+    first, _ = marching_cubes_blocks(sdf_fn, lower, upper, resolution, block_size=128)
+    box_lower, box_upper = first.vertices.min(axis=0), first.vertices.max(axis=0)
+    margin = 0.1 * (box_upper - box_lower)
+    box_lower, box_upper = np.maximum(box_lower - margin, lower), np.minimum(box_upper + margin, upper)
+    mesh, _ = marching_cubes_blocks(sdf_fn, box_lower, box_upper, resolution, block_size=128)
+    return mesh
+
+
+@contextmanager
+def torch_encoders(model):
+    """Run ``model`` with the pure-torch encoder (the state before issue 14) for the block: a fused
+    grid is a HashGrid subclass with the same parameters, so its class is swapped back and forth."""
+    from sparsecraft.fields import HashGrid
+
+    grids = [m for m in model.modules() if isinstance(m, HashGrid)]
+    classes = [type(g) for g in grids]
+    for grid in grids:
+        grid.__class__ = HashGrid
+    try:
+        yield model
+    finally:
+        for grid, cls in zip(grids, classes):
+            grid.__class__ = cls
+
+
+def bench_eval(run_dir: Path) -> list[dict]:
+    from sparsecraft.callbacks.mesh_export import export_model_mesh
+    from sparsecraft.export.__main__ import load_model
+
+    model, _ = load_model(run_dir, run_dir / "checkpoints" / "last.ckpt")
+    scene = test_scene(run_dir)
+    with torch_encoders(model):
+        before = render_seconds(model, scene, 300, 400, 2048, None)
+    now = render_seconds(model, scene, 300, 400, 8192, 1e-4)
+    rows = [
+        {
+            "what": "one 400x300 test view, demo network",
+            "before_s": round(before, 2),
+            "now_s": round(now, 2),
+            "speed_up": round(before / now, 2),
+            "note": "before: torch encoder, every ray shaded, chunks of 2048 rays",
+        }
+    ]
+    print(f"eval {rows[-1]}", flush=True)
+    with torch.no_grad(), torch_encoders(model):
+        old = best_of(lambda: old_mesh_passes(model.sdf_field.sdf, model.radius, 256), 1)
+    with torch.no_grad():
+        new_256 = best_of(lambda: export_model_mesh(model, 256, None, "cpu"), 1)
+        new_512 = best_of(lambda: export_model_mesh(model, 512, None, "cpu"), 1)
+    rows.append(
+        {
+            "what": "mesh export 256^3, demo network",
+            "before_s": round(old, 1),
+            "now_s": round(new_256, 1),
+            "speed_up": round(old / new_256, 2),
+            "note": "before: torch encoder, two full passes, without vertex colours",
+        }
+    )
+    rows.append(
+        {
+            "what": "mesh export 512^3, demo network",
+            "before_s": None,
+            "now_s": round(new_512, 1),
+            "speed_up": None,
+            "note": "before: over 14 min (issue 14), not re-run",
+        }
+    )
+    for row in rows[-2:]:
+        print(f"eval {row}", flush=True)
+    return rows
+
+
+def table(rows: list[dict], columns: list[str]) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        lines.append("| " + " | ".join("" if row.get(c) is None else str(row.get(c)) for c in columns) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    sections = argv or ["encoder", "train", "demo", "eval"]
+    unknown = set(sections) - {"encoder", "train", "demo", "eval"}
+    if unknown:
+        print(f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval", file=sys.stderr)
+        return 2
+    torch.set_num_threads(THREADS)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    previous = json.loads((RESULTS / "speed.json").read_text()) if (RESULTS / "speed.json").exists() else {}
+    results = dict(previous)
+    results["machine"] = {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "threads": THREADS,
+        "load_average_at_start": os.getloadavg()[0],
+    }
+    if "encoder" in sections:
+        results["encoder"] = bench_encoder()
+    if "train" in sections:
+        results["train"] = bench_train()
+    if "demo" in sections:
+        results["demo"] = bench_demo()
+    if "eval" in sections:
+        demo_now = RUNS / "demo_now"
+        if not (demo_now / "checkpoints" / "last.ckpt").exists():
+            print(
+                "eval needs the demo section's run first (outputs/benchmarks/speed/demo_now)", file=sys.stderr
+            )
+            return 2
+        results["eval"] = bench_eval(demo_now)
+    atomic_write_text(RESULTS / "speed.json", json.dumps(results, indent=2))
+    parts = [f"Machine: {results['machine']}", ""]
+    if "encoder" in results:
+        parts += ["## Hash grid, forward + backward (M points/s)", ""]
+        parts.append(
+            table(
+                results["encoder"], ["config", "points", "torch_mpts_per_s", "fused_mpts_per_s", "speed_up"]
+            )
+        )
+    if "train" in results:
+        parts += ["", "## Training steps/s (in process)", ""]
+        columns = ["case", "before_steps_per_s", "now_steps_per_s", "speed_up"]
+        parts.append(table(results["train"], columns + ["view_400x300_before_s", "view_400x300_now_s"]))
+    if "demo" in results:
+        parts += ["", "## `+experiment=demo` end to end", ""]
+        parts.append(
+            table(
+                results["demo"],
+                ["run", "overrides", "wall_s", "fit_s", "steps_per_s", "test_s", "chamfer", "psnr"],
+            )
+        )
+    if "eval" in results:
+        parts += ["", "## Evaluation", ""]
+        parts.append(table(results["eval"], ["what", "before_s", "now_s", "speed_up", "note"]))
+    markdown = "\n".join(parts) + "\n"
+    atomic_write_text(RESULTS / "speed.md", markdown)
+    print(markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
