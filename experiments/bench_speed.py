@@ -2,6 +2,7 @@
 
     python experiments/bench_speed.py            # everything (about 15 minutes on 2 idle cores)
     python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval
+    python experiments/bench_speed.py preset     # the two preset=cpu runs on dtu_scan24 (~27 minutes)
 
 Sections:
 - encoder: hash-grid forward + backward (M points/s), pure torch against the fused C++ encoder, at the
@@ -14,7 +15,9 @@ Sections:
   AdamW, and today's defaults: wall time and quality (Chamfer, PSNR);
 - eval: with the demo run's checkpoint: one 400x300 test view (every ray shaded, chunks of 2048, as
   before; and with early termination, chunks of 8192) and mesh export (the old two full passes at
-  256^3; the culled passes at 256^3 and 512^3).
+  256^3; the culled passes at 256^3 and 512^3);
+- preset (not in the default set, ~27 minutes): ``+experiment=dtu_3view preset=cpu`` and
+  ``+experiment=dtu_nvs_3view preset=cpu`` on ``../shared/data/dtu_scan24``, cues computed afresh.
 
 Threads: 2 everywhere (``num_threads=2``), so that rows compare like with like; run it on an idle
 machine. Results: ``experiments/results/speed.json`` and ``speed.md``.
@@ -168,12 +171,13 @@ def bench_train() -> list[dict]:
         row["now_steps_per_s"] = round(now, 3)
         row["speed_up"] = round(row["now_steps_per_s"] / row["before_steps_per_s"], 2)
         if "official" in name:
-            # The network after its few steps: its occupancy grid is the sphere-init shell, an object
-            # that covers ~3% of the grid (a clean object; real scans occupy more early in training).
+            # The network after its few steps, its occupancy grid still that of the sphere init at a low
+            # sharpness: most of the cube is occupied, the worst case for a render. The path before
+            # (torch encoder, every sample shaded, 2048 rays a chunk) needs over 24 GB for this at
+            # 1024 samples per ray and was killed here; the README gave ~7 min per view for it.
             model.eval()
+            row["occupied_fraction"] = round(model.occupancy_grid.occupied_fraction(), 3)
             scene = datamodule.val_scene
-            with torch_encoders(model):
-                row["view_400x300_before_s"] = round(render_seconds(model, scene, 300, 400, 2048, None), 1)
             row["view_400x300_now_s"] = round(render_seconds(model, scene, 300, 400, 8192, 1e-4), 1)
         print(f"train {name}: {row}", flush=True)
         rows.append(row)
@@ -320,18 +324,73 @@ def bench_eval(run_dir: Path) -> list[dict]:
     return rows
 
 
+PRESET_RUNS = {
+    "dtu_3view": ["+experiment=dtu_3view", "preset=cpu", "data.root=../shared/data/dtu_scan24"],
+    "dtu_nvs_3view": [
+        "+experiment=dtu_nvs_3view", "preset=cpu", "data.root=../shared/data/dtu_scan24", "data.downscale=1",
+    ],
+}  # fmt: skip
+
+
+def bench_preset() -> list[dict]:
+    """The two ``preset=cpu`` runs on dtu_scan24 end to end (stereo cues computed afresh)."""
+    rows = []
+    for name, overrides in PRESET_RUNS.items():
+        run_dir = RUNS / f"preset_{name}"
+        command = [
+            sys.executable,
+            "-m",
+            "sparsecraft.run",
+            *overrides,
+            f"hydra.run.dir={run_dir}",
+            "resume=false",
+        ]
+        subprocess.run(["rm", "-rf", str(run_dir)], check=True)
+        started = time.time()
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+        wall = time.time() - started
+        if result.returncode != 0:
+            raise RuntimeError(f"preset {name} failed:\n{result.stderr[-3000:]}")
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        rows.append(
+            {
+                "run": " ".join(overrides),
+                "wall_min": round(wall / 60, 1),
+                "setup_s": round(metrics["time/setup_s"], 1),
+                "fit_s": round(metrics["time/fit_s"], 1),
+                "test_s": round(metrics["time/test_s"], 1),
+                "test_views": len(list((run_dir / "renders").glob("*_pred.png"))),
+                "masked_psnr": metrics.get("test/masked_psnr"),
+                "masked_ssim": metrics.get("test/masked_ssim"),
+                "psnr": metrics.get("test/psnr"),
+            }
+        )
+        print(f"preset {rows[-1]}", flush=True)
+    return rows
+
+
+def cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
 def table(rows: list[dict], columns: list[str]) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
-        lines.append("| " + " | ".join("" if row.get(c) is None else str(row.get(c)) for c in columns) + " |")
+        lines.append("| " + " | ".join(cell(row.get(c)) for c in columns) + " |")
     return "\n".join(lines)
 
 
 def main(argv: list[str]) -> int:
     sections = argv or ["encoder", "train", "demo", "eval"]
-    unknown = set(sections) - {"encoder", "train", "demo", "eval"}
+    unknown = set(sections) - {"encoder", "train", "demo", "eval", "preset"}
     if unknown:
-        print(f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval", file=sys.stderr)
+        print(
+            f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval | preset", file=sys.stderr
+        )
         return 2
     torch.set_num_threads(THREADS)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -349,6 +408,8 @@ def main(argv: list[str]) -> int:
         results["train"] = bench_train()
     if "demo" in sections:
         results["demo"] = bench_demo()
+    if "preset" in sections:
+        results["preset"] = bench_preset()
     if "eval" in sections:
         demo_now = RUNS / "demo_now"
         if not (demo_now / "checkpoints" / "last.ckpt").exists():
@@ -369,7 +430,7 @@ def main(argv: list[str]) -> int:
     if "train" in results:
         parts += ["", "## Training steps/s (in process)", ""]
         columns = ["case", "before_steps_per_s", "now_steps_per_s", "speed_up"]
-        parts.append(table(results["train"], columns + ["view_400x300_before_s", "view_400x300_now_s"]))
+        parts.append(table(results["train"], columns + ["occupied_fraction", "view_400x300_now_s"]))
     if "demo" in results:
         parts += ["", "## `+experiment=demo` end to end", ""]
         parts.append(
@@ -378,6 +439,19 @@ def main(argv: list[str]) -> int:
                 ["run", "overrides", "wall_s", "fit_s", "steps_per_s", "test_s", "chamfer", "psnr"],
             )
         )
+    if "preset" in results:
+        parts += ["", "## `preset=cpu` on dtu_scan24, end to end (cues, training, mesh, test views)", ""]
+        columns = [
+            "run",
+            "wall_min",
+            "setup_s",
+            "fit_s",
+            "test_s",
+            "test_views",
+            "masked_psnr",
+            "masked_ssim",
+        ]
+        parts.append(table(results["preset"], columns + ["psnr"]))
     if "eval" in results:
         parts += ["", "## Evaluation", ""]
         parts.append(table(results["eval"], ["what", "before_s", "now_s", "speed_up", "note"]))
