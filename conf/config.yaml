@@ -18,8 +18,9 @@ defaults:
 # Names the output folder outputs/<name>/<overrides>.
 name: default
 seed: 42
-# torch CPU threads for the whole run; null: torch's default capped to the cores idle at start (the
-# 1-minute load average), since oversubscribed threads made the demo 3.6x slower on a shared machine.
+# torch CPU threads for the whole run; null: torch's default capped to the cores idle at start
+# (measured over 0.3 s from /proc/stat), since oversubscribed threads made the demo 3.6x slower on a
+# shared machine.
 num_threads: null
 # Resume from <run dir>/checkpoints/last.ckpt when it exists (the same command continues a killed run).
 resume: true

@@ -17,7 +17,7 @@ Sections:
   before; and with early termination, chunks of 8192) and mesh export (the old two full passes at
   256^3; the culled passes at 256^3 and 512^3);
 - preset (not in the default set, ~27 minutes): ``+experiment=dtu_3view preset=cpu`` and
-  ``+experiment=dtu_nvs_3view preset=cpu`` on ``../shared/data/dtu_scan24``, cues computed afresh.
+  ``+experiment=dtu_nvs_3view preset=cpu`` on ``../shared/data/dtu_scan24``, cues computed in the run.
 
 Threads: 2 everywhere (``num_threads=2``), so that rows compare like with like; run it on an idle
 machine. Results: ``experiments/results/speed.json`` and ``speed.md``.
@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -36,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from benchmark_runs import run_command
 
 from sparsecraft.scene.io import atomic_write_text
 
@@ -202,10 +204,7 @@ def baseline_tree() -> Path:
 def run_demo(label: str, extra: list[str], tree: Path = ROOT) -> dict:
     run_dir = RUNS / f"demo_{label}"
     threads = [f"num_threads={THREADS}"] if tree == ROOT else []  # the baseline has no such key
-    command = [
-        sys.executable, "-m", "sparsecraft.run", "+experiment=demo", *threads,
-        f"hydra.run.dir={run_dir}", "resume=false", *extra,
-    ]  # fmt: skip
+    command = run_command(["+experiment=demo", *threads, *extra], run_dir)
     env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
     started = time.time()
     result = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
@@ -324,28 +323,25 @@ def bench_eval(run_dir: Path) -> list[dict]:
     return rows
 
 
+# mvs.cache_dir=null: the stereo cues are computed in the run, as on a first run.
 PRESET_RUNS = {
-    "dtu_3view": ["+experiment=dtu_3view", "preset=cpu", "data.root=../shared/data/dtu_scan24"],
+    "dtu_3view": [
+        "+experiment=dtu_3view", "preset=cpu", "data.root=../shared/data/dtu_scan24", "mvs.cache_dir=null",
+    ],
     "dtu_nvs_3view": [
         "+experiment=dtu_nvs_3view", "preset=cpu", "data.root=../shared/data/dtu_scan24", "data.downscale=1",
+        "mvs.cache_dir=null",
     ],
 }  # fmt: skip
 
 
 def bench_preset() -> list[dict]:
-    """The two ``preset=cpu`` runs on dtu_scan24 end to end (stereo cues computed afresh)."""
+    """The two ``preset=cpu`` runs on dtu_scan24 end to end, stereo cues included."""
     rows = []
     for name, overrides in PRESET_RUNS.items():
         run_dir = RUNS / f"preset_{name}"
-        command = [
-            sys.executable,
-            "-m",
-            "sparsecraft.run",
-            *overrides,
-            f"hydra.run.dir={run_dir}",
-            "resume=false",
-        ]
-        subprocess.run(["rm", "-rf", str(run_dir)], check=True)
+        command = run_command(overrides, run_dir)
+        shutil.rmtree(run_dir, ignore_errors=True)
         started = time.time()
         result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
         wall = time.time() - started

@@ -64,16 +64,14 @@ def mean_samples_per_step(run_dir: Path) -> float | None:
     return sum(values) / len(values)
 
 
+def run_command(overrides: list[str], run_dir: Path) -> list[str]:
+    """``python -m sparsecraft.run`` with ``overrides`` into ``run_dir``, starting over."""
+    return [sys.executable, "-m", "sparsecraft.run", *overrides, f"hydra.run.dir={run_dir}", "resume=false"]
+
+
 def run_one(name: str, overrides: list[str], suite: str) -> dict:
     run_dir = ROOT / "outputs" / "benchmarks" / suite / name
-    command = [
-        sys.executable,
-        "-m",
-        "sparsecraft.run",
-        *overrides,
-        f"hydra.run.dir={run_dir}",
-        "resume=false",
-    ]
+    command = run_command(overrides, run_dir)
     timer = ["/usr/bin/time", "-v"] if shutil.which("/usr/bin/time") else []
     started = time.time()
     result = subprocess.run(timer + command, capture_output=True, text=True, cwd=ROOT)

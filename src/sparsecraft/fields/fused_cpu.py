@@ -14,7 +14,6 @@ time (``make install`` does).
 from __future__ import annotations
 
 import functools
-import logging
 from pathlib import Path
 from types import ModuleType
 
@@ -22,8 +21,6 @@ import torch
 
 from sparsecraft.fields import fused_triton
 from sparsecraft.fields.hash_grid import HashGrid
-
-log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("csrc") / "hash_grid_cpu.cpp"
 EXTENSION_NAME = "sparsecraft_hash_grid_cpu"
@@ -81,11 +78,10 @@ class _FusedEncode(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         (points,) = ctx.saved_tensors
-        arguments = (grad_out, points, ctx.n_entries, ctx.grid_layout, ctx.n_levels)
+        layout, n_entries, n_levels = ctx.grid_layout, ctx.n_entries, ctx.n_levels
         if ctx.on_triton:
-            grad_table = fused_triton.triton_backward(*arguments)
+            grad_table = fused_triton.triton_backward(grad_out, points, n_entries, layout, n_levels)
         else:
-            grad_out, points, n_entries, layout, n_levels = arguments
             grad_table = fused_extension().backward(grad_out, points, n_entries, *layout, n_levels)
         return None, grad_table, None, None, None
 

@@ -6,7 +6,6 @@ Knows nothing of datasets or Lightning; neural fields come in as plain callables
 from sparsecraft.render.composite import (
     accumulate_along_rays,
     composite_depth,
-    composite_normals,
     transmittance_weights,
 )
 from sparsecraft.render.marching import march_background, march_rays, ray_aabb_intersect
@@ -29,7 +28,6 @@ __all__ = [
     "RaySamples",
     "accumulate_along_rays",
     "composite_depth",
-    "composite_normals",
     "cos_anneal_ratio",
     "density_alpha",
     "hfneus_alpha",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 
 def segment_starts(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
@@ -59,10 +58,3 @@ def composite_depth(
 ) -> torch.Tensor:
     """(n_rays,) expected depth sum w t_mid, not divided by opacity (a missed ray has depth 0)."""
     return accumulate_along_rays(weights, midpoints[:, None], ray_indices, n_rays)[:, 0]
-
-
-def composite_normals(
-    weights: torch.Tensor, normals: torch.Tensor, ray_indices: torch.Tensor, n_rays: int
-) -> torch.Tensor:
-    """(n_rays, 3) unit vector along sum w n (zero for rays with no weight). normals: (S, 3)."""
-    return F.normalize(accumulate_along_rays(weights, normals, ray_indices, n_rays), dim=-1, eps=1e-12)

@@ -15,6 +15,7 @@ C = C_fg + C_bg (1 - O_fg).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -23,7 +24,6 @@ import torch.nn.functional as F
 from sparsecraft.render.composite import (
     accumulate_along_rays,
     composite_depth,
-    composite_normals,
     segment_starts,
     transmittance_weights,
 )
@@ -111,19 +111,11 @@ def render_rays(
         sdf = gradients = alpha = weights = None
         out["ray_indices"] = samples.ray_indices.new_zeros(0)
     elif n_fg > 0:
-        sample_directions = samples.directions(bundle)
-        sdf, gradients, features = sdf_fn(samples.positions(bundle))
-        sdf = sdf.reshape(-1)
-        normals = F.normalize(gradients, dim=-1, eps=1e-12)
-        cos = (sample_directions * normals).sum(dim=-1)
-        alpha = alpha_fn(sdf, cos, samples.deltas, inv_s, cos_anneal_ratio)
-        weights, _ = transmittance_weights(alpha, samples.ray_indices, n_rays)
-        colours = color_fn(features, sample_directions, normals)
-        rgb_foreground = accumulate_along_rays(weights, colours["rgb"], samples.ray_indices, n_rays)
-        opacity = accumulate_along_rays(weights, None, samples.ray_indices, n_rays)[:, 0]
-        depth = composite_depth(weights, samples.midpoints, samples.ray_indices, n_rays)
-        normal = composite_normals(weights, normals, samples.ray_indices, n_rays)
-        for key, value in colours.items():
+        shaded = shade_samples(samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio)
+        sdf, gradients, alpha, weights = shaded.sdf, shaded.gradients, shaded.alpha, shaded.weights
+        rgb_foreground, opacity, depth = shaded.rgb, shaded.opacity, shaded.depth
+        normal = F.normalize(shaded.normal_sum, dim=-1, eps=1e-12)
+        for key, value in shaded.colours.items():
             if key != "rgb":
                 out[SAMPLE_KEY_NAMES.get(key, f"sample_{key}")] = value
     else:
@@ -175,9 +167,64 @@ def render_rays(
     return out
 
 
+@dataclass
+class ShadedSamples:
+    """Per sample (S,): sdf, gradients (S, 3), alpha, weights, colours (the colour function's dict);
+    per ray: rgb (R, 3), opacity (R,), depth (R,), normal_sum (R, 3) = sum w n (not normalised)."""
+
+    sdf: torch.Tensor
+    gradients: torch.Tensor
+    alpha: torch.Tensor
+    weights: torch.Tensor
+    colours: dict[str, torch.Tensor]
+    rgb: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    normal_sum: torch.Tensor
+
+
+def shade_samples(
+    samples: RaySamples,
+    bundle: RayBundle,
+    sdf_fn: SdfFn,
+    color_fn: ColorFn,
+    alpha_fn,
+    inv_s: torch.Tensor | float,
+    cos_anneal_ratio: float,
+    carried: torch.Tensor | None = None,
+) -> ShadedSamples:
+    """Fields, opacity and compositing of packed samples (sorted by ray, a ray's samples in order).
+
+    carried: (R,) transmittance in front of each ray's first sample here (None: 1), so that a ray can
+    be composited in consecutive parts.
+    """
+    n_rays, rays = samples.n_rays, samples.ray_indices
+    directions = samples.directions(bundle)
+    sdf, gradients, features = sdf_fn(samples.positions(bundle))
+    sdf = sdf.reshape(-1)
+    normals = F.normalize(gradients, dim=-1, eps=1e-12)
+    cos = (directions * normals).sum(dim=-1)
+    alpha = alpha_fn(sdf, cos, samples.deltas, inv_s, cos_anneal_ratio)
+    weights, _ = transmittance_weights(alpha, rays, n_rays)
+    if carried is not None:
+        weights = weights * carried[rays]
+    colours = color_fn(features, directions, normals)
+    return ShadedSamples(
+        sdf=sdf,
+        gradients=gradients,
+        alpha=alpha,
+        weights=weights,
+        colours=colours,
+        rgb=accumulate_along_rays(weights, colours["rgb"], rays, n_rays),
+        opacity=accumulate_along_rays(weights, None, rays, n_rays)[:, 0],
+        depth=composite_depth(weights, samples.midpoints, rays, n_rays),
+        normal_sum=accumulate_along_rays(weights, normals, rays, n_rays),
+    )
+
+
 @torch.no_grad()
 def shade_in_waves(
-    samples,
+    samples: RaySamples,
     bundle: RayBundle,
     sdf_fn: SdfFn,
     color_fn: ColorFn,
@@ -218,22 +265,16 @@ def shade_in_waves(
         wave_samples = RaySamples(
             ray_indices[selected], samples.t_starts[selected], samples.t_ends[selected], n_rays
         )
-        rays = wave_samples.ray_indices
-        directions = wave_samples.directions(bundle)
-        sdf, gradients, features = sdf_fn(wave_samples.positions(bundle))
-        normals = F.normalize(gradients, dim=-1, eps=1e-12)
-        cos = (directions * normals).sum(dim=-1)
-        alpha = alpha_fn(sdf.reshape(-1), cos, wave_samples.deltas, inv_s, cos_anneal_ratio)
-        local_weights, _ = transmittance_weights(alpha, rays, n_rays)
-        weights = local_weights * carried[rays]
-        colours = color_fn(features, directions, normals)
-        rgb += accumulate_along_rays(weights, colours["rgb"], rays, n_rays)
-        opacity += accumulate_along_rays(weights, None, rays, n_rays)[:, 0]
-        depth += composite_depth(weights, wave_samples.midpoints, rays, n_rays)
-        normal_sum += accumulate_along_rays(weights, normals, rays, n_rays)
+        part = shade_samples(
+            wave_samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio, carried
+        )
+        rgb += part.rgb
+        opacity += part.opacity
+        depth += part.depth
+        normal_sum += part.normal_sum
         # The wave's total transmittance per ray; an opaque sample (alpha = 1) stops its ray exactly.
-        clear = torch.ones(n_rays, device=rays.device, dtype=dtype).scatter_reduce_(
-            0, rays, (1.0 - alpha).to(dtype), reduce="prod"
+        clear = torch.ones(n_rays, device=ray_indices.device, dtype=dtype).scatter_reduce_(
+            0, wave_samples.ray_indices, (1.0 - part.alpha).to(dtype), reduce="prod"
         )
         carried = carried * clear
     normal = F.normalize(normal_sum, dim=-1, eps=1e-12)
