@@ -195,6 +195,8 @@ def baseline_tree() -> Path:
     tree = RUNS / f"tree_{BASELINE_COMMIT}"
     if not (tree / "src" / "sparsecraft").is_dir():
         tree.parent.mkdir(parents=True, exist_ok=True)
+        # A worktree whose folder was deleted stays registered until pruned, and would block the add.
+        subprocess.run(["git", "worktree", "prune"], cwd=ROOT, check=True)
         subprocess.run(
             ["git", "worktree", "add", "--detach", str(tree), BASELINE_COMMIT], cwd=ROOT, check=True
         )
