@@ -105,28 +105,19 @@ class FusedHashGrid(HashGrid):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        scales = self.level_scales.tolist()
         self._layouts: dict[tuple[str, bool], tuple] = {}
-        self._layout_values = (
-            scales,
-            [int(r) for r in self.level_resolutions],
-            list(self.level_offsets),
-            list(self.level_table_sizes),
-            self.n_dense_levels,
-        )
 
     def layout(self, device: torch.device, for_triton: bool) -> tuple:
         """(scales, resolutions, offsets, sizes, n_dense) as tensors for one kernel family, cached."""
         key = (str(device), for_triton)
         if key not in self._layouts:
-            scales, resolutions, offsets, sizes, n_dense = self._layout_values
             scale_dtype = torch.float32 if for_triton else torch.float64
             self._layouts[key] = (
-                torch.tensor(scales, dtype=scale_dtype, device=device),
-                torch.tensor(resolutions, dtype=torch.int64, device=device),
-                torch.tensor(offsets, dtype=torch.int64, device=device),
-                torch.tensor(sizes, dtype=torch.int64, device=device),
-                n_dense,
+                self.level_scales.to(device=device, dtype=scale_dtype),
+                torch.tensor(self.level_resolutions, dtype=torch.int64, device=device),
+                self.level_offsets_tensor.to(device),
+                self.level_sizes_tensor.to(device),
+                self.n_dense_levels,
             )
         return self._layouts[key]
 

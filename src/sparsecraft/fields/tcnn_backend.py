@@ -119,7 +119,7 @@ def make_hash_grid(
       first use), Triton on CUDA, torch for input gradients; ConfigError when neither can run here;
     - 'tcnn': tiny-cuda-nn, CUDA only, ConfigError when unavailable;
     - 'auto': tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else fused, else torch
-      (with a warning that says why the fused CPU encoder is missing).
+      (with a warning that says why the fused CPU encoder is missing when it falls back to torch).
     ``device`` is only a hint for 'auto'; the caller still moves the module where it belongs.
     """
     key = str(backend).lower()
@@ -128,11 +128,11 @@ def make_hash_grid(
     if key == "auto":
         on_cuda = device is not None and torch.device(device).type == "cuda"
         if on_cuda and tcnn_available():
-            key = "tcnn"
+            key = "tcnn"  # no fused encoder is built or looked for then
         else:
             key = "fused" if fused_cpu.fused_available() else "torch"
-        if fused_cpu.fused_extension() is None:
-            _warn_fused_missing()
+            if key == "torch":
+                _warn_fused_missing()
     if key == "fused" and not fused_cpu.fused_available():
         raise ConfigError(
             f"hash grid backend 'fused': the C++ extension cannot be built here "
