@@ -11,6 +11,8 @@ defaults:
   - hydra: default
   - ablation: full
   - debug: null
+  # Training on object masks: protocol=masked (conf/protocol/); default: the paper's, without masks.
+  - protocol: null
   # Sizes for the machine at hand, applied on top of the experiment: preset=cpu (conf/preset/).
   - preset: null
   - _self_
@@ -34,5 +36,9 @@ evaluation:
   # A folder with DTU's official evaluation files (stl###_total.ply, ObsMask###_10.mat, Plane###.mat):
   # when set, the mesh is cleaned with the training masks and scored in millimetres (dtu/* metrics).
   dtu_eval_dir: null
-  # Ray casting of the cleaning's ray-hit cull: auto (embree when installed) | embree | raster.
+  # The cleaning's visibility cull: faces (each face's centroid is tested, so every seen face is kept)
+  # | pixels (the official script: faces hit by one ray per mask pixel, which at 400x300 drops most
+  # faces of a 512^3 mesh, seen or not).
+  face_test: faces
+  # Ray casting of face_test=pixels: auto (embree when installed) | embree | raster.
   ray_backend: auto

@@ -205,3 +205,16 @@ def test_debug_overlay_does_not_override_the_users_values():
     cfg = overlaid(["+experiment=demo", "debug=fast", "trainer.max_steps=35", "mvs.min_points=12345"])
     assert cfg.trainer.max_steps == 35 and cfg.mvs.min_points == 12345
     assert overlaid(["+experiment=demo", "debug=fast"]).trainer.max_steps == 20
+
+
+def test_masked_protocol_trains_on_masks_without_a_background_field_under_the_preset():
+    cfg = overlaid(["+experiment=dtu_3view", "protocol=masked", "preset=cpu", "data.root=x"])
+    assert cfg.data.use_masks and cfg.mvs.use_masks and cfg.system.losses.mask.value > 0
+    assert cfg.model.background_field is None and cfg.callbacks.progressive.background_levels is None
+    assert not cfg.system.random_background and cfg.trainer.max_steps == 2000
+    paper = overlaid(["+experiment=dtu_3view", "preset=cpu", "data.root=x"])
+    assert not paper.data.use_masks and not paper.mvs.use_masks and paper.model.background_field is not None
+    user = overlaid(
+        ["+experiment=dtu_3view", "protocol=masked", "system.losses.mask.value=0.3", "data.root=x"]
+    )
+    assert user.system.losses.mask.value == 0.3

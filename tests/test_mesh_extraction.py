@@ -46,3 +46,18 @@ def test_extract_mesh_two_passes_find_both_parts():
     assert two_spheres(torch.from_numpy(mesh.vertices).double()).abs().max() < 2e-3
     near_small = np.linalg.norm(mesh.vertices - SMALL_CENTRE.numpy(), axis=1) < 2 * SMALL_RADIUS
     assert near_small.sum() > 20
+
+
+def test_carving_removes_the_surface_outside_the_region_and_keeps_the_rest_unchanged():
+    from sparsecraft.export.mesh import carved_sdf
+
+    def region(points):  # everything but a box around the small sphere
+        return ~((points - SMALL_CENTRE).abs() < 0.1).all(dim=-1)
+
+    carved = extract_mesh(carved_sdf(two_spheres, region, 2.0 / 96), 1.0, resolution=96, coarse_resolution=48)
+    near_small = np.linalg.norm(carved.vertices - SMALL_CENTRE.numpy(), axis=1) < 0.1
+    assert not near_small.any()
+    # The big sphere is left whole: on the surface, with its full area.
+    area = carved.to_trimesh().area
+    assert abs(area - 4 * np.pi * BIG_RADIUS**2) < 0.01 * area
+    assert two_spheres(torch.from_numpy(carved.vertices).double()).abs().max() < 5e-3

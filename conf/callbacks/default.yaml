@@ -35,6 +35,13 @@ mesh_export:
   coarse_resolution: null
   every_n_steps: 0
   preview_resolution: 64
+  # Also write mesh/mesh_*_clean.ply: the surface the training views see (inside their masks when the
+  # scene has them), pieces under min_component_faces faces dropped (DTU's cleaning; the raw mesh stays).
+  clean: true
+  min_component_faces: 500
+  # Extract the surface only where the training views constrain it: hull (the masks' visual hull) |
+  # seen (inside at least one training image) | auto (hull when trained on masks, else seen) | none.
+  carve: auto
 validation_images:
   _target_: sparsecraft.callbacks.ValidationImages
 test_renders:

@@ -8,4 +8,4 @@ job:
   chdir: false
   config:
     override_dirname:
-      exclude_keys: [experiment, resume, fit, test, export_mesh, hydra.verbose, trainer, logger, evaluation.dtu_eval_dir, evaluation.ray_backend]
+      exclude_keys: [experiment, resume, fit, test, export_mesh, hydra.verbose, trainer, logger, evaluation.dtu_eval_dir, evaluation.ray_backend, evaluation.face_test]

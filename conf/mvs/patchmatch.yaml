@@ -7,6 +7,7 @@ backend: patchmatch
 min_points: 1000
 cache_dir: ${paths.cache_dir}/mvs
 radius: ${model.radius}
-use_masks: false
+# Stereo only inside the object masks (with data.use_masks, e.g. protocol=masked).
+use_masks: ${data.use_masks}
 device: null
 num_threads: null

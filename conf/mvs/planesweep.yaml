@@ -9,6 +9,7 @@ radius: ${model.radius}
 num_sources: 2
 window: 7
 min_ncc: 0.5
-use_masks: false
+# Stereo only inside the object masks (with data.use_masks, e.g. protocol=masked).
+use_masks: ${data.use_masks}
 device: null
 num_threads: null

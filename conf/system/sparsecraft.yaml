@@ -9,6 +9,9 @@ taylor_pairs: 5000
 eikonal_uniform_points: 4096
 cos_anneal_steps: null
 random_background: true
+# A step whose loss or gradient is NaN/inf is skipped; this many in a row stop the run (last good
+# checkpoint kept; a non-finite checkpoint is never written).
+max_nonfinite_steps: 20
 losses:
   _target_: sparsecraft.system.LossWeights
   rgb: {_target_: sparsecraft.schedules.ConstantSchedule, value: 1.0}

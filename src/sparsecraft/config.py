@@ -132,11 +132,12 @@ def scale_schedule(cfg, experiment_max_steps: int, experiment_levels: dict[str, 
     return cfg
 
 
-OVERLAY_GROUPS = ("debug", "preset")
+OVERLAY_GROUPS = ("debug", "protocol", "preset")
 
 
 def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experiment: Callable):
-    """The debug and preset overlays on top of the composed experiment, then the user's own values.
+    """The debug, protocol and preset overlays, in that order, on top of the composed experiment, then
+    the user's own values.
 
     choices: Hydra's group choices; task_overrides: the command line's overrides; compose_experiment:
     overrides -> composed config (Hydra's compose). A preset (``preset=cpu``) also rescales the
@@ -146,6 +147,7 @@ def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experi
     groups = set(choices)
     user = user_value_overrides(task_overrides, groups)
     cfg = merge_overlay(cfg, "debug", choices.get("debug"), user)
+    cfg = merge_overlay(cfg, "protocol", choices.get("protocol"), user)
     preset = choices.get("preset")
     if not preset:
         return cfg

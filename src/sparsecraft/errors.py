@@ -33,3 +33,7 @@ class CheckpointError(SparseCraftError):
 
 class EvaluationError(SparseCraftError):
     """Evaluation inputs (ground-truth files, meshes) are missing or malformed."""
+
+
+class NonFiniteError(SparseCraftError):
+    """Training went non-finite (NaN or infinite loss, gradients or parameters) and cannot go on."""

@@ -134,7 +134,9 @@ def scan_number(scan, root) -> int:
     return int(found.group(1))
 
 
-def dtu_metrics(scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend: str) -> dict:
+def dtu_metrics(
+    scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend: str, face_test: str = "faces"
+) -> dict:
     """The DTU protocol on the exported mesh: SparseNeuS cleaning with the training views' masks, the
     cleaned mesh written to ``mesh/mesh_dtu_clean.ply`` (millimetres), then DTUeval-python's Chamfer
     against the official files in ``eval_dir``. Returns ``dtu/*`` scores."""
@@ -153,6 +155,7 @@ def dtu_metrics(scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend
         projections,
         train.scene_to_world.double().numpy(),
         backend=backend,
+        face_test=face_test,
     )
     if len(cleaned.faces):
         write_mesh_atomic(
@@ -198,12 +201,15 @@ def train(cfg: DictConfig) -> dict:
 def _train(cfg: DictConfig, hydra_config) -> dict:
     import lightning as L
 
+    from sparsecraft.callbacks.checkpoint_io import check_checkpoint
+
     output_dir = Path(hydra_config.runtime.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     last = output_dir / "checkpoints" / "last.ckpt"
     resolved = OmegaConf.to_container(cfg, resolve=True)
     if cfg.resume and last.exists():
         check_resumable(output_dir, resolved)
+        check_checkpoint(last)
     atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(resolved))
     L.seed_everything(cfg.seed, workers=True)
     started = time.time()
@@ -231,7 +237,7 @@ def _train(cfg: DictConfig, hydra_config) -> dict:
     if cfg.export_mesh and exporter is not None:
         mesh_started = time.time()
         if exporter.scene_mesh is None:
-            exporter.export(system, datamodule.train_scene)
+            exporter.export(system, datamodule)
         metrics.update(mesh_metrics(exporter.scene_mesh, datamodule, cfg.chamfer_samples))
         metrics["mesh/path"] = str(exporter.world_path) if exporter.world_path else "none"
         evaluation = cfg.get("evaluation") or {}
@@ -243,6 +249,7 @@ def _train(cfg: DictConfig, hydra_config) -> dict:
                     evaluation.dtu_eval_dir,
                     output_dir,
                     evaluation.get("ray_backend", "auto"),
+                    evaluation.get("face_test", "faces"),
                 )
             )
         timings["time/mesh_metrics_s"] = time.time() - mesh_started

@@ -3,18 +3,21 @@ rendering and the optimiser; schedules and progress live in typed objects and ca
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, fields
 
 import lightning as L
 import torch
 
 from sparsecraft import losses as loss_terms
-from sparsecraft.errors import ConfigError
+from sparsecraft.errors import ConfigError, NonFiniteError
 from sparsecraft.eval.image_metrics import psnr as psnr_metric
 from sparsecraft.model import SparseCraftModel
 from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
 from sparsecraft.render.renderer import next_train_ray_count
 from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR, WarmupThenExponentialLR
+
+log = logging.getLogger(__name__)
 
 TAYLOR_FORMS = ("scalar", "projection")
 
@@ -67,6 +70,13 @@ class RayBudget:
     dynamic: bool = True
 
 
+def all_finite(tensors: list[torch.Tensor]) -> bool:
+    """True when no tensor of the list holds a NaN or an infinity (one norm per tensor)."""
+    if not tensors:
+        return True
+    return bool(torch.stack(torch._foreach_norm(tensors)).isfinite().all())
+
+
 class SparseCraftSystem(L.LightningModule):
     def __init__(
         self,
@@ -80,6 +90,7 @@ class SparseCraftSystem(L.LightningModule):
         taylor_pairs: int = 5000,
         cos_anneal_steps: int | None = None,
         random_background: bool = True,
+        max_nonfinite_steps: int = 20,
     ) -> None:
         super().__init__()
         if taylor_form not in TAYLOR_FORMS:
@@ -94,6 +105,11 @@ class SparseCraftSystem(L.LightningModule):
         self.taylor_pairs = taylor_pairs
         self.cos_anneal_steps = cos_anneal_steps
         self.random_background = random_background
+        # A step whose loss or gradient is non-finite is skipped; this many in a row stop the run.
+        self.max_nonfinite_steps = max_nonfinite_steps
+        self.nonfinite_streak = 0
+        self.nonfinite_since = 0
+        self.skipped_steps = 0
         # Checkpointed so that a resumed run continues with the same ray count.
         self.register_buffer("train_num_rays", torch.tensor(rays.initial_rays, dtype=torch.long))
         self.ray_sampler = None
@@ -161,7 +177,11 @@ class SparseCraftSystem(L.LightningModule):
         if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
             terms.update(self.cue_losses(weights))
 
-        loss = sum(weights[name] * value for name, value in terms.items())
+        weighted = {name: weights[name] * value for name, value in terms.items()}
+        loss = sum(weighted.values())
+        if not bool(torch.isfinite(loss)):
+            bad = next((name for name, value in weighted.items() if not bool(torch.isfinite(value))), "loss")
+            return self.skip_nonfinite_step(f"loss term {bad!r}")
         self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
         # The other scalars only on the steps the logger writes: each self.log costs ~0.1 ms of Python,
         # a few percent of a CPU step.
@@ -183,6 +203,53 @@ class SparseCraftSystem(L.LightningModule):
             )
             self.train_num_rays.fill_(new_rays)
         return loss
+
+    def skip_nonfinite_step(self, what: str) -> None:
+        """Count a skipped step (training_step returns None: no backward, and the optimiser step that
+        Lightning still makes, counted in global_step, has no gradient to apply); stop with
+        NonFiniteError after ``max_nonfinite_steps`` in a row."""
+        self.nonfinite_streak += 1
+        self.skipped_steps += 1
+        step = self.global_step
+        if self.nonfinite_streak == 1:
+            self.nonfinite_since = step
+            log.warning("step %d: %s is non-finite, step skipped", step, what)
+        if self.nonfinite_streak >= self.max_nonfinite_steps:
+            raise NonFiniteError(
+                f"steps {self.nonfinite_since} to {step}: {what} non-finite in all of them (skipped); "
+                f"{self.last_checkpoint_note()}; lower system.optimizer.lr, or raise "
+                "system.max_nonfinite_steps"
+            )
+        return None
+
+    def last_checkpoint_note(self) -> str:
+        callback = getattr(self.trainer, "checkpoint_callback", None)
+        last = getattr(callback, "last_model_path", "") or ""
+        return f"the last good checkpoint {last} is kept" if last else "no checkpoint was written yet"
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        gradients = [
+            p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None
+        ]
+        if not gradients:  # training_step skipped this step: Lightning still calls the optimiser
+            return
+        if all_finite(gradients):
+            self.nonfinite_streak = 0
+            return
+        # Parameters without a gradient are left alone by the optimiser: the step is skipped.
+        for group in optimizer.param_groups:
+            for parameter in group["params"]:
+                parameter.grad = None
+        self.skip_nonfinite_step("a gradient")
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        if not all_finite([p.detach() for p in self.parameters()]):
+            raise NonFiniteError(
+                f"step {self.global_step}: the parameters became non-finite after an optimiser step; "
+                f"{self.last_checkpoint_note()}; lower system.optimizer.lr"
+            )
+        if self.skipped_steps and self.global_step % self.trainer.log_every_n_steps == 0:
+            self.log("train/skipped_steps", float(self.skipped_steps), on_step=True)
 
     def cue_losses(self, weights: dict[str, float]) -> dict[str, torch.Tensor]:
         """Taylor, MVS-colour and direct-supervision terms on pairs (q, p) drawn from the pool."""
@@ -227,6 +294,12 @@ class SparseCraftSystem(L.LightningModule):
             cos_anneal_ratio=self.current_cos_anneal_ratio(),
             background_color=torch.full((3,), background, device=self.device),
         )
+        bad = int((~torch.isfinite(out["rgb"])).any(dim=-1).sum())
+        if bad:
+            raise NonFiniteError(
+                f"view {scene.names[index]}: {bad} rendered pixels are non-finite at step {self.global_step} "
+                "(the network diverged); lower system.optimizer.lr"
+            )
         out["rgb"] = out["rgb"].clamp(0, 1)
         out["gt"] = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
         return out

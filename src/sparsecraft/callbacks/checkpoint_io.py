@@ -1,17 +1,83 @@
-"""Checkpoints written atomically: a SIGKILL during a save never leaves a truncated ``last.ckpt``."""
+"""Checkpoints written atomically (a SIGKILL during a save never leaves a truncated ``last.ckpt``), never
+with a non-finite value, and checked before a run resumes from one."""
 
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
+import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from sparsecraft.errors import CheckpointError, NonFiniteError
+
+
+def _tensors(value, prefix: str):
+    if isinstance(value, torch.Tensor):
+        yield prefix, value
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _tensors(item, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(value, (list, tuple)):
+        for index, item in enumerate(value):
+            yield from _tensors(item, f"{prefix}.{index}")
+
+
+def nonfinite_tensors(checkpoint: dict) -> list[str]:
+    """Names of the floating-point tensors holding a NaN or an infinity in a checkpoint's model weights
+    (``state_dict``) and optimiser states."""
+    names = []
+    for section in ("state_dict", "optimizer_states"):
+        for name, tensor in _tensors(checkpoint.get(section, {}), section):
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                names.append(name)
+    return names
+
+
+def check_checkpoint(path: str | os.PathLike) -> None:
+    """Raise CheckpointError, naming ``path`` and the way out, when it cannot be read or holds
+    non-finite values."""
+    path = Path(path)
+    remedy = "pass resume=false to start the run over (or delete the file)"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            broken = archive.testzip()
+        if broken is not None:
+            raise CheckpointError(f"{path}: the checkpoint is corrupt (entry {broken}); {remedy}")
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except CheckpointError:
+        raise
+    except Exception as error:  # zipfile, pickle and torch raise many types for a damaged file
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise CheckpointError(f"{path}: the checkpoint cannot be read ({reason}); {remedy}") from error
+    bad = nonfinite_tensors(checkpoint) if isinstance(checkpoint, dict) else []
+    if bad:
+        raise CheckpointError(f"{path}: the checkpoint holds non-finite values ({bad[0]}, ...); {remedy}")
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
     def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        bad = nonfinite_tensors(checkpoint)
+        if bad:
+            kept = f"the last good checkpoint {path} is kept" if path.exists() else "no earlier checkpoint"
+            raise NonFiniteError(
+                f"step {checkpoint.get('global_step')}: refusing to write a non-finite checkpoint "
+                f"({len(bad)} tensors, e.g. {bad[0]}); {kept}"
+            )
         temporary = path.with_name(f".{path.name}.tmp")
-        super().save_checkpoint(checkpoint, temporary, storage_options)
-        os.replace(temporary, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not os.access(path.parent, os.W_OK):
+                raise PermissionError(13, "Permission denied", str(path.parent))
+            super().save_checkpoint(checkpoint, temporary, storage_options)
+            os.replace(temporary, path)
+        except OSError as error:
+            if temporary.exists():
+                temporary.unlink()
+            reason = error.strerror or str(error)
+            raise CheckpointError(
+                f"cannot write the checkpoint {path}: {reason} (folder {path.parent}); make it writable "
+                "or choose another hydra.run.dir"
+            ) from error

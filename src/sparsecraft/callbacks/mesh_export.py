@@ -9,20 +9,88 @@ import lightning as L
 import numpy as np
 import torch
 
-from sparsecraft.export.mesh import Mesh, attach_normals_and_colours, extract_mesh, write_mesh_atomic
+from sparsecraft.errors import ConfigError
+from sparsecraft.export.mesh import (
+    Mesh,
+    attach_normals_and_colours,
+    carved_sdf,
+    extract_mesh,
+    write_mesh_atomic,
+)
 
 log = logging.getLogger(__name__)
 
 
-def export_model_mesh(model, resolution: int, coarse_resolution: int | None, device) -> Mesh:
-    """Scene-frame mesh of a SparseCraftModel with FD normals and diffuse vertex colours."""
-    mesh = extract_mesh(model.sdf_field.sdf, model.radius, resolution, coarse_resolution, device=device)
+CARVE_MODES = ("auto", "hull", "seen", "none")
+
+
+def export_model_mesh(model, resolution: int, coarse_resolution: int | None, device, region=None) -> Mesh:
+    """Scene-frame mesh of a SparseCraftModel with FD normals and diffuse vertex colours.
+
+    region: None, or points (P, 3) -> (P,) bool, the part of space where the SDF is trusted; outside
+    it the SDF is raised to at least one fine voxel, so no surface is extracted there."""
+    sdf_fn = model.sdf_field.sdf
+    if region is not None:
+        sdf_fn = carved_sdf(sdf_fn, region, 2.0 * model.radius / resolution)
+    mesh = extract_mesh(sdf_fn, model.radius, resolution, coarse_resolution, device=device)
     return attach_normals_and_colours(mesh, model.geometry, model.radiance_field.diffuse_rgb, device=device)
+
+
+def constrained_region(scene, mode: str, trained_on_masks: bool, device):
+    """The part of space the training views constrain, as points (P, 3) -> (P,) bool, or None.
+
+    ``hull``: the visual hull of the training masks (dilated as DTU's cleaning dilates them);
+    ``seen``: space inside at least one training image; ``auto``: hull when the run trained on the
+    masks, else seen; ``none``: everywhere (None). From 3 views the hash grid keeps surfaces that no
+    ray ever passed through, out of every image (hash collisions with the object's cells)."""
+    from sparsecraft.eval.dtu import dilate_masks
+    from sparsecraft.scene.visual_hull import in_visual_hull
+
+    if mode not in CARVE_MODES:
+        raise ConfigError(f"callbacks.mesh_export.carve must be one of {CARVE_MODES}, got {mode!r}")
+    if mode == "none":
+        return None
+    if mode == "auto":
+        mode = "hull" if trained_on_masks else "seen"
+    if mode == "hull":
+        if scene.masks is None:
+            raise ConfigError("callbacks.mesh_export.carve=hull needs object masks (the scene has none)")
+        masks = torch.from_numpy(np.stack(dilate_masks(scene.masks.numpy())))
+    else:
+        masks = torch.ones(scene.num_views, scene.height, scene.width, dtype=torch.bool)
+    masks = masks.to(device)
+    intrinsics, scene_to_camera = scene.intrinsics.to(device), scene.scene_to_camera.to(device)
+    return lambda points: in_visual_hull(points, masks, intrinsics, scene_to_camera)
+
+
+def clean_mesh(mesh: Mesh, scene, min_component_faces: int) -> tuple[Mesh, np.ndarray, dict]:
+    """The surface the training views of ``scene`` see (scene frame): the DTU cleaning
+    (:func:`sparsecraft.eval.dtu.clean_dtu_mesh`) with the scene's object masks, or with the whole
+    images when it has none. Returns the cleaned mesh (possibly empty), the indices (K,) of its faces in
+    ``mesh`` and the face counts per stage."""
+    from sparsecraft.eval.dtu import clean_dtu_mesh
+
+    if scene.masks is not None:
+        masks = [mask.numpy() for mask in scene.masks]
+    else:
+        masks = [np.ones((scene.height, scene.width), dtype=bool)] * scene.num_views
+    projections = (scene.intrinsics @ scene.scene_to_camera[:, :3, :]).double().numpy()
+    cleaned = clean_dtu_mesh(
+        mesh.vertices, mesh.faces, masks, projections, np.eye(4), min_component_faces=min_component_faces
+    )
+    return mesh.with_faces(cleaned.face_index), cleaned.face_index, cleaned.stats
 
 
 class MeshExport(L.Callback):
     """At the end of fit, writes ``mesh/mesh_world.ply`` (input frame) and ``mesh/mesh_scene.ply``
-    (normalised frame); every ``every_n_steps`` (0 = never) logs a coarse mesh to TensorBoard."""
+    (normalised frame); every ``every_n_steps`` (0 = never) logs a coarse mesh to TensorBoard. The
+    surface is extracted only in the part of space the training views constrain (``carve``, see
+    :func:`constrained_region`).
+
+    With ``clean``, also ``mesh/mesh_world_clean.ply`` and ``mesh/mesh_scene_clean.ply``: the part of the
+    surface the training views see (:func:`clean_mesh`), without pieces of fewer than
+    ``min_component_faces`` faces. From 3 views most of an object is unseen; the raw mesh closes it with
+    a guess, the cleaned one leaves it open, as DTU's protocol scores it."""
 
     def __init__(
         self,
@@ -31,14 +99,24 @@ class MeshExport(L.Callback):
         coarse_resolution: int | None = None,
         every_n_steps: int = 0,
         preview_resolution: int = 64,
+        clean: bool = True,
+        min_component_faces: int = 500,
+        carve: str = "auto",
     ) -> None:
         self.output_dir = Path(output_dir)
         self.resolution = resolution
         self.coarse_resolution = coarse_resolution
         self.every_n_steps = every_n_steps
         self.preview_resolution = preview_resolution
+        self.clean = clean
+        self.min_component_faces = min_component_faces
+        if carve not in CARVE_MODES:
+            raise ConfigError(f"callbacks.mesh_export.carve must be one of {CARVE_MODES}, got {carve!r}")
+        self.carve = carve
         self.world_path: Path | None = None
         self.scene_mesh: Mesh | None = None
+        self.clean_scene_mesh: Mesh | None = None
+        self.clean_stats: dict = {}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
@@ -65,10 +143,15 @@ class MeshExport(L.Callback):
                 )
 
     @torch.no_grad()
-    def export(self, pl_module, scene) -> Path | None:
-        """Extract, colour and write the mesh; returns the world-frame PLY path (None if empty)."""
+    def export(self, pl_module, datamodule) -> Path | None:
+        """Extract, colour and write the mesh of the datamodule's training scene; returns the world-frame
+        PLY path (None if empty)."""
         pl_module.eval()
-        mesh = export_model_mesh(pl_module.model, self.resolution, self.coarse_resolution, pl_module.device)
+        scene = datamodule.train_scene
+        region = constrained_region(scene, self.carve, bool(datamodule.use_masks), pl_module.device)
+        mesh = export_model_mesh(
+            pl_module.model, self.resolution, self.coarse_resolution, pl_module.device, region
+        )
         if mesh.is_empty:
             log.warning("the SDF has no zero crossing inside the bounding cube: no mesh written")
             return None
@@ -77,9 +160,23 @@ class MeshExport(L.Callback):
         world = mesh.transformed(scene.scene_to_world.numpy())
         self.world_path = write_mesh_atomic(world, self.output_dir / "mesh_world.ply")
         log.info("mesh: %d vertices, %d faces -> %s", len(mesh.vertices), len(mesh.faces), self.world_path)
+        if self.clean:
+            cleaned, _, self.clean_stats = clean_mesh(mesh, scene, self.min_component_faces)
+            if cleaned.is_empty:
+                log.warning("mesh cleaning kept no face (%s): no cleaned mesh written", self.clean_stats)
+            else:
+                self.clean_scene_mesh = cleaned
+                write_mesh_atomic(cleaned, self.output_dir / "mesh_scene_clean.ply")
+                path = write_mesh_atomic(
+                    cleaned.transformed(scene.scene_to_world.numpy()),
+                    self.output_dir / "mesh_world_clean.ply",
+                )
+                log.info(
+                    "cleaned mesh (seen by the training views): %d faces -> %s", len(cleaned.faces), path
+                )
         return self.world_path
 
     def on_train_end(self, trainer, pl_module) -> None:
-        self.export(pl_module, trainer.datamodule.train_scene)
+        self.export(pl_module, trainer.datamodule)
         if self.every_n_steps:
             self.log_preview(trainer, pl_module)

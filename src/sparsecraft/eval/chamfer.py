@@ -266,6 +266,86 @@ def project_to_pixels(points: np.ndarray, intrinsics, world_to_camera) -> tuple[
     return (camera_points @ k.T)[:, :2] / safe[:, None], depth
 
 
+def _camera_stack(intrinsics, scene_to_camera) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3, 3) intrinsics and (N, 4, 4) poses as float64 arrays; one (3, 3) intrinsics is shared."""
+    scene_to_camera = np.asarray(
+        scene_to_camera.detach().cpu() if isinstance(scene_to_camera, torch.Tensor) else scene_to_camera,
+        dtype=np.float64,
+    )
+    if scene_to_camera.ndim == 2:
+        scene_to_camera = scene_to_camera[None]
+    intrinsics = np.asarray(
+        intrinsics.detach().cpu() if isinstance(intrinsics, torch.Tensor) else intrinsics, dtype=np.float64
+    )
+    if intrinsics.ndim == 2:
+        intrinsics = np.broadcast_to(intrinsics, (len(scene_to_camera), 3, 3))
+    if len(intrinsics) != len(scene_to_camera):
+        raise EvaluationError(f"{len(intrinsics)} intrinsics for {len(scene_to_camera)} camera poses")
+    return intrinsics, scene_to_camera
+
+
+def surface_points_seen(
+    vertices,
+    faces,
+    points: np.ndarray,
+    point_faces: np.ndarray,
+    intrinsics,
+    scene_to_camera,
+    height: int,
+    width: int,
+    masks=None,
+    relative_depth_tolerance: float = 5e-3,
+    cull_back_faces: bool = False,
+) -> np.ndarray:
+    """In how many views each point on the mesh is seen (and, with ``masks``, seen inside the mask).
+
+    The test (a depth buffer, not ray casting): rasterise the first-hit face buffer of the mesh per view
+    (:func:`rasterize_first_hit`); a point is seen when it projects into the image in front of the camera
+    and the face hit at its pixel is its own face or does not occlude it: the ray from the camera to the
+    point meets that face's plane no nearer than (1 - ``relative_depth_tolerance``) x the point's depth.
+    Comparing against the occluder's plane along the point's own ray, rather than against the depth at
+    the pixel centre, keeps grazing-angle points whose pixel centre lands on a neighbouring face. A pixel
+    whose centre misses the mesh (at the silhouette) counts as not seeing the point. Within the tolerance
+    of an occluding edge or silhouette, points of back faces can pass; ``cull_back_faces`` (for meshes
+    with outward, consistently oriented faces) rejects points whose own face looks away from the camera.
+
+    vertices: (V, 3); faces: (F, 3); points: (P, 3) on the mesh; point_faces: (P,) the face of each point;
+    intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4); masks: None or N bool (H, W).
+    Returns (P,) int64.
+    """
+    vertices, faces = _mesh_arrays(vertices, faces)
+    intrinsics, scene_to_camera = _camera_stack(intrinsics, scene_to_camera)
+    if masks is not None and len(masks) != len(scene_to_camera):
+        raise EvaluationError(f"{len(masks)} masks for {len(scene_to_camera)} camera poses")
+    seen = np.zeros(len(points), dtype=np.int64)
+    for view, (k_matrix, w2c) in enumerate(zip(intrinsics, scene_to_camera)):
+        face_buffer, _ = rasterize_first_hit(vertices, faces, k_matrix, w2c, height, width)
+        pixels, depth = project_to_pixels(points, k_matrix, w2c)
+        col, row = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
+        in_image = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        row, col = row.clip(0, height - 1), col.clip(0, width - 1)
+        buffer_face = face_buffer[row, col]
+        hit = buffer_face >= 0
+        # Where the camera-to-point ray (x = s * point, in camera coordinates) meets the occluder's plane.
+        camera_vertices = vertices @ w2c[:3, :3].T + w2c[:3, 3]
+        camera_points = points @ w2c[:3, :3].T + w2c[:3, 3]
+        occluder = camera_vertices[faces[buffer_face.clip(min=0)]]  # (P, 3, 3)
+        normal = np.cross(occluder[:, 1] - occluder[:, 0], occluder[:, 2] - occluder[:, 0])
+        along_ray = np.einsum("pk,pk->p", normal, camera_points)
+        plane_offset = np.einsum("pk,pk->p", normal, occluder[:, 0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fraction = np.where(np.abs(along_ray) > 1e-300, plane_offset / along_ray, np.inf)
+        not_occluded = hit & ((buffer_face == point_faces) | (fraction >= 1.0 - relative_depth_tolerance))
+        if cull_back_faces:
+            own = camera_vertices[faces[point_faces]]
+            own_normal = np.cross(own[:, 1] - own[:, 0], own[:, 2] - own[:, 0])
+            not_occluded &= np.einsum("pk,pk->p", own_normal, camera_points) < 0  # faces the camera
+        if masks is not None:
+            not_occluded &= np.asarray(masks[view], dtype=bool)[row, col]
+        seen += in_image & not_occluded
+    return seen
+
+
 def visible_surface_points(
     vertices,
     faces,
@@ -282,36 +362,13 @@ def visible_surface_points(
     return_face_index: bool = False,
 ):
     """Surface points of a (ground-truth) mesh seen by at least ``min_views`` of the given cameras: the
-    analogue of DTU's observation mask for scenes with an exact mesh.
-
-    Method (depth buffer, not ray casting): sample the surface (:func:`sample_mesh_surface`, ``n_points``
-    or ``density``), rasterise the first-hit face buffer of the mesh per view (:func:`rasterize_first_hit`),
-    and call a point visible in a view when it projects into the image in front of the camera and the
-    face hit at its pixel is its own face or does not occlude it: the ray from the camera to the point
-    meets that face's plane no nearer than (1 - ``relative_depth_tolerance``) x the point's depth.
-    Comparing against the occluder's plane along the point's own ray, rather than against the depth at
-    the pixel centre, keeps grazing-angle points whose pixel centre lands on a neighbouring face. A pixel
-    whose centre misses the mesh (at the silhouette) counts as not seeing the point. Within the tolerance
-    of an occluding edge or silhouette, points of back faces can pass; ``cull_back_faces`` (for meshes
-    with outward, consistently oriented faces) rejects points whose own face looks away from the camera.
+    analogue of DTU's observation mask for scenes with an exact mesh. The surface is sampled with
+    :func:`sample_mesh_surface` (``n_points`` or ``density``), each sample tested with
+    :func:`surface_points_seen`.
 
     vertices: (V, 3); faces: (F, 3); intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4).
     Returns points (P, 3) (and their faces (P,) with ``return_face_index``).
     """
-    vertices, faces = _mesh_arrays(vertices, faces)
-    scene_to_camera = np.asarray(
-        scene_to_camera.detach().cpu() if isinstance(scene_to_camera, torch.Tensor) else scene_to_camera,
-        dtype=np.float64,
-    )
-    if scene_to_camera.ndim == 2:
-        scene_to_camera = scene_to_camera[None]
-    intrinsics = np.asarray(
-        intrinsics.detach().cpu() if isinstance(intrinsics, torch.Tensor) else intrinsics, dtype=np.float64
-    )
-    if intrinsics.ndim == 2:
-        intrinsics = np.broadcast_to(intrinsics, (len(scene_to_camera), 3, 3))
-    if len(intrinsics) != len(scene_to_camera):
-        raise EvaluationError(f"{len(intrinsics)} intrinsics for {len(scene_to_camera)} camera poses")
     points, point_faces = sample_mesh_surface(
         vertices,
         faces,
@@ -320,31 +377,58 @@ def visible_surface_points(
         seed=seed,
         return_face_index=True,
     )
-    seen = np.zeros(len(points), dtype=np.int64)
-    for k_matrix, w2c in zip(intrinsics, scene_to_camera):
-        face_buffer, _ = rasterize_first_hit(vertices, faces, k_matrix, w2c, height, width)
-        pixels, depth = project_to_pixels(points, k_matrix, w2c)
-        col, row = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
-        in_image = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        buffer_face = face_buffer[row.clip(0, height - 1), col.clip(0, width - 1)]
-        hit = buffer_face >= 0
-        # Where the camera-to-point ray (x = s * point, in camera coordinates) meets the occluder's plane.
-        camera_vertices = vertices @ w2c[:3, :3].T + w2c[:3, 3]
-        camera_points = points @ w2c[:3, :3].T + w2c[:3, 3]
-        occluder = camera_vertices[faces[buffer_face.clip(min=0)]]  # (P, 3, 3)
-        normal = np.cross(occluder[:, 1] - occluder[:, 0], occluder[:, 2] - occluder[:, 0])
-        along_ray = np.einsum("pk,pk->p", normal, camera_points)
-        plane_offset = np.einsum("pk,pk->p", normal, occluder[:, 0])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = np.where(np.abs(along_ray) > 1e-300, plane_offset / along_ray, np.inf)
-        not_occluded = hit & ((buffer_face == point_faces) | (fraction >= 1.0 - relative_depth_tolerance))
-        if cull_back_faces:
-            own = camera_vertices[faces[point_faces]]
-            own_normal = np.cross(own[:, 1] - own[:, 0], own[:, 2] - own[:, 0])
-            not_occluded &= np.einsum("pk,pk->p", own_normal, camera_points) < 0  # faces the camera
-        seen += in_image & not_occluded
+    seen = surface_points_seen(
+        vertices,
+        faces,
+        points,
+        point_faces,
+        intrinsics,
+        scene_to_camera,
+        height,
+        width,
+        relative_depth_tolerance=relative_depth_tolerance,
+        cull_back_faces=cull_back_faces,
+    )
     keep = seen >= min_views
     return (points[keep], point_faces[keep]) if return_face_index else points[keep]
+
+
+def visible_faces(
+    vertices,
+    faces,
+    intrinsics,
+    scene_to_camera,
+    height: int,
+    width: int,
+    masks=None,
+    min_views: int = 1,
+    relative_depth_tolerance: float = 5e-3,
+) -> np.ndarray:
+    """Faces whose centroid at least ``min_views`` views see (inside their ``masks``, when given).
+
+    A per-face test (:func:`surface_points_seen` on the centroids), so a face smaller than a pixel is
+    kept when it is seen, unlike a cull by one ray per pixel, which keeps only the faces that some pixel
+    centre happens to hit (at 400x300 most faces of a 512^3 mesh).
+    vertices: (V, 3); faces: (F, 3); intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4); masks:
+    None or N bool (height, width). Returns (F,) bool.
+    """
+    vertices, faces = _mesh_arrays(vertices, faces)
+    if len(faces) == 0:
+        return np.zeros(0, dtype=bool)
+    centroids = vertices[faces].mean(axis=1)
+    seen = surface_points_seen(
+        vertices,
+        faces,
+        centroids,
+        np.arange(len(faces)),
+        intrinsics,
+        scene_to_camera,
+        height,
+        width,
+        masks=masks,
+        relative_depth_tolerance=relative_depth_tolerance,
+    )
+    return seen >= min_views
 
 
 def synthetic_mesh_scores(

@@ -35,6 +35,7 @@ from sparsecraft.eval.chamfer import (
     nearest_distances,
     project_to_pixels,
     rasterize_first_hit,
+    visible_faces,
 )
 from sparsecraft.scene.cameras import decompose_projection, image_rays
 
@@ -190,6 +191,18 @@ def faces_hit_in_masks(
     return hit
 
 
+def faces_seen_in_masks(vertices, faces, masks: Sequence[np.ndarray], cameras) -> np.ndarray:
+    """Faces seen (centroid unoccluded, :func:`sparsecraft.eval.chamfer.visible_faces`) inside the
+    mask of at least one view. vertices: (V, 3); faces: (F, 3); masks: N bool (H_i, W_i); cameras: N
+    (K, world_to_camera). Returns (F,) bool."""
+    vertices, faces = _mesh_arrays(vertices, faces)
+    seen = np.zeros(len(faces), dtype=bool)
+    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
+        height, width = mask.shape
+        seen |= visible_faces(vertices, faces, intrinsics, world_to_camera[None], height, width, masks=[mask])
+    return seen
+
+
 def face_components(faces: np.ndarray) -> np.ndarray:
     """Connected-component label of every face, faces being connected through shared edges. (F,) int."""
     faces = np.asarray(faces, dtype=np.int64)
@@ -216,6 +229,31 @@ def large_component_faces(faces: np.ndarray, min_faces: int = MIN_COMPONENT_FACE
     if len(labels) == 0:
         return np.zeros(0, dtype=bool)
     return np.bincount(labels)[labels] >= min_faces
+
+
+def largest_piece_outside_hull(
+    vertices, faces, masks: Sequence[np.ndarray], cameras, dilation: int = MASK_DILATION
+) -> float:
+    """Share of the mesh's faces in its largest edge-connected piece outside the views' visual hull
+    (:func:`sparsecraft.scene.visual_hull.in_visual_hull` of the face centroids, masks dilated with the
+    ``dilation`` ellipse). vertices: (V, 3); faces: (F, 3); masks: N (H, W); cameras: N (K,
+    world_to_camera). Returns a fraction in [0, 1] (0 for an empty mesh)."""
+    from sparsecraft.scene.visual_hull import in_visual_hull
+
+    vertices, faces = _mesh_arrays(vertices, faces)
+    if len(faces) == 0:
+        return 0.0
+    centroids = torch.from_numpy(vertices[faces].mean(axis=1))
+    inside = in_visual_hull(
+        centroids,
+        torch.from_numpy(np.stack(dilate_masks(masks, dilation))),
+        torch.as_tensor(np.stack([k for k, _ in cameras])),
+        torch.as_tensor(np.stack([w2c for _, w2c in cameras])),
+    ).numpy()
+    outside = faces[~inside]
+    if len(outside) == 0:
+        return 0.0
+    return float(np.bincount(face_components(outside)).max() / len(faces))
 
 
 def compact_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -250,6 +288,7 @@ def clean_dtu_mesh(
     min_views: int = MIN_VIEWS,
     min_component_faces: int = MIN_COMPONENT_FACES,
     backend: str = "auto",
+    face_test: str = "faces",
 ) -> CleanedMesh:
     """SparseNeuS' DTU mesh cleaning.
 
@@ -259,7 +298,11 @@ def clean_dtu_mesh(
 
     1. vertex cull: a vertex survives when it projects inside the dilated mask in >= ``min_views`` views;
        a face when all three vertices survive;
-    2. ray-hit cull: of those faces, keep the ones hit first by a ray through some dilated-mask pixel;
+    2. visibility cull: of those faces, keep the ones some view sees inside its dilated mask. With
+       ``face_test="faces"`` (default) each face's centroid is tested (:func:`faces_seen_in_masks`);
+       ``"pixels"`` is the official cull, the faces hit first by the ray through some dilated-mask pixel
+       centre (``backend``: embree or our rasteriser), which at 400x300 drops most faces of a 512^3
+       mesh, seen or not, and so the completeness of the cleaned mesh;
     3. component filter: drop edge-connected components of fewer than ``min_component_faces`` faces;
     4. map to millimetres with ``scale_mat``.
     """
@@ -282,8 +325,13 @@ def clean_dtu_mesh(
 
     vertex_kept = vertex_mask_counts(vertices, dilated, cameras) >= min_views
     after_vertex_cull = np.nonzero(vertex_kept[faces].all(axis=1))[0]
-    # The ray cull sees only the surviving faces, as in the official two-step script.
-    hit = faces_hit_in_masks(vertices, faces[after_vertex_cull], dilated, cameras, backend)
+    # The visibility cull sees only the surviving faces, as in the official two-step script.
+    if face_test == "faces":
+        hit = faces_seen_in_masks(vertices, faces[after_vertex_cull], dilated, cameras)
+    elif face_test == "pixels":
+        hit = faces_hit_in_masks(vertices, faces[after_vertex_cull], dilated, cameras, backend)
+    else:
+        raise EvaluationError(f"clean_dtu_mesh: face_test must be 'faces' or 'pixels', got {face_test!r}")
     raw_face_index = after_vertex_cull[hit]
     large = large_component_faces(faces[raw_face_index], min_component_faces)
     face_index = raw_face_index[large]

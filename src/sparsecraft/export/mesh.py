@@ -12,7 +12,7 @@ import torch
 import trimesh
 from skimage.measure import marching_cubes
 
-from sparsecraft.errors import SparseCraftError
+from sparsecraft.errors import NonFiniteError, SparseCraftError
 from sparsecraft.scene.io import atomic_write_bytes
 
 
@@ -39,6 +39,21 @@ class Mesh:
             normals /= np.linalg.norm(normals, axis=-1, keepdims=True).clip(1e-12)
         return Mesh(vertices.astype(np.float32), self.faces, normals, self.colours)
 
+    def with_faces(self, face_index: np.ndarray) -> Mesh:
+        """The faces ``face_index`` (K,) and the vertices they use, with their normals and colours."""
+        faces = self.faces[face_index]
+        used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
+
+        def pick(values):
+            return None if values is None else values[used]
+
+        return Mesh(
+            self.vertices[used],
+            inverse.reshape(-1, 3).astype(np.int64),
+            pick(self.normals),
+            pick(self.colours),
+        )
+
     def to_trimesh(self) -> trimesh.Trimesh:
         colours = None if self.colours is None else (np.clip(self.colours, 0, 1) * 255).astype(np.uint8)
         return trimesh.Trimesh(
@@ -62,6 +77,11 @@ def _evaluate_block(sdf_fn, xs, ys, zs, device, chunk) -> np.ndarray:
         dim=-1,
     ).reshape(-1, 3)
     values = torch.cat([sdf_fn(part.to(device)).float().cpu() for part in grid.split(chunk)])
+    bad = int((~torch.isfinite(values)).sum())
+    if bad:
+        raise NonFiniteError(
+            f"mesh extraction: the SDF is non-finite at {bad} lattice points (the network diverged)"
+        )
     return values.reshape(len(xs), len(ys), len(zs)).numpy()
 
 
@@ -142,6 +162,21 @@ def marching_cubes_blocks(
 
 
 DEFAULT_COARSE_RESOLUTION = 128
+
+
+def carved_sdf(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    region: Callable[[torch.Tensor], torch.Tensor],
+    floor: float,
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``sdf_fn`` raised to at least ``floor`` (> 0) outside ``region`` (points (P, 3) -> (P,) bool), so
+    that marching cubes finds no surface there; inside, the SDF is unchanged."""
+
+    def carved(points: torch.Tensor) -> torch.Tensor:
+        values = sdf_fn(points)
+        return torch.where(region(points), values, values.clamp(min=floor))
+
+    return carved
 
 
 def extract_mesh(

@@ -30,6 +30,41 @@ def _to_pixels(points: torch.Tensor, intrinsics: torch.Tensor, scene_to_camera: 
     return homogeneous[:, :2] / safe[:, None], depth
 
 
+def in_visual_hull(
+    points: torch.Tensor,
+    masks: torch.Tensor,
+    intrinsics: torch.Tensor,
+    scene_to_camera: torch.Tensor,
+    min_views: int = 1,
+) -> torch.Tensor:
+    """Which points lie in the visual hull of the masks.
+
+    A point is in the hull when, in every view where it projects inside the image (in front of the
+    camera), it lands on a mask pixel. Projecting outside an image does not carve (partial views don't
+    cut the object), but a point must be seen by at least ``min_views`` views to be in the hull at all.
+    With all-true masks this is the part of space that ``min_views`` cameras see.
+    points: (P, 3); masks: (N, H, W) bool; intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4).
+    Returns (P,) bool.
+    """
+    num_views, height, width = masks.shape
+    points = points.float()
+    # Only points that survived so far are projected into the next view: carving discards most early.
+    alive = torch.arange(points.shape[0], device=points.device)
+    seen = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
+    for view in range(num_views):
+        pixels, depth = _to_pixels(points[alive], intrinsics[view].float(), scene_to_camera[view].float())
+        cols = torch.floor(pixels[:, 0]).long()
+        rows = torch.floor(pixels[:, 1]).long()
+        visible = (depth > 0) & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+        on_mask = torch.zeros_like(visible)
+        on_mask[visible] = masks[view][rows[visible], cols[visible]]
+        seen[alive] += visible.long()
+        alive = alive[on_mask | ~visible]
+    inside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    inside[alive] = seen[alive] >= min_views
+    return inside
+
+
 def carve_visual_hull(
     masks: torch.Tensor,
     intrinsics: torch.Tensor,
@@ -38,31 +73,13 @@ def carve_visual_hull(
     radius: float = 1.0,
     min_views: int = 1,
 ) -> torch.Tensor:
-    """Carve the voxel grid with the masks.
+    """The voxels of the grid whose centres are in the visual hull (:func:`in_visual_hull`).
 
-    A voxel centre is kept when, in every view where it projects inside the image (in front of the camera),
-    it lands on a mask pixel. Projecting outside an image does not carve (partial views don't cut the
-    object), but a voxel must be seen by at least ``min_views`` views to be kept at all.
     masks: (N, H, W) bool; intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4). Returns (R, R, R) bool.
     """
-    num_views, height, width = masks.shape
-    device = masks.device
-    centres = voxel_centres(resolution, radius, dtype=torch.float32, device=device).reshape(-1, 3)
-    # Only voxels that survived so far are projected into the next view: carving discards most early.
-    alive = torch.arange(centres.shape[0], device=device)
-    seen = torch.zeros(centres.shape[0], dtype=torch.int64, device=device)
-    for view in range(num_views):
-        pixels, depth = _to_pixels(centres[alive], intrinsics[view].float(), scene_to_camera[view].float())
-        cols = torch.floor(pixels[:, 0]).long()
-        rows = torch.floor(pixels[:, 1]).long()
-        visible = (depth > 0) & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-        on_mask = torch.zeros_like(visible)
-        on_mask[visible] = masks[view][rows[visible], cols[visible]]
-        seen[alive] += visible.long()
-        alive = alive[on_mask | ~visible]
-    occupancy = torch.zeros(centres.shape[0], dtype=torch.bool, device=device)
-    occupancy[alive] = seen[alive] >= min_views
-    return occupancy.reshape(resolution, resolution, resolution)
+    centres = voxel_centres(resolution, radius, dtype=torch.float32, device=masks.device).reshape(-1, 3)
+    inside = in_visual_hull(centres, masks, intrinsics, scene_to_camera, min_views)
+    return inside.reshape(resolution, resolution, resolution)
 
 
 def surface_voxels(occupancy: torch.Tensor) -> torch.Tensor:
