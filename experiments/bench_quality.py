@@ -63,7 +63,7 @@ def overrides(scene: str, views: str, protocol: str) -> list[str]:
         f"data.root={SHARED / 'data' / scene}",
         f"data.views={views}",
         "data.downscale=1",
-        "data.test_view_spec=[" + ",".join(str(v) for v in NVS_TEST_VIEWS) + "]",
+        "data.test_view_spec=dtu_nvs_test",
     ]
     if protocol == "masked":
         chosen.append("protocol=masked")

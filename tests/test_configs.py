@@ -1,5 +1,6 @@
 """Every experiment composes, and the config groups instantiate the classes they name."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -218,3 +219,22 @@ def test_masked_protocol_trains_on_masks_without_a_background_field_under_the_pr
         ["+experiment=dtu_3view", "protocol=masked", "system.losses.mask.value=0.3", "data.root=x"]
     )
     assert user.system.losses.mask.value == 0.3
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("trainer.max_steps=abc", "trainer.max_steps: expected a number, got 'abc'"),
+        ("system.random_background=3", "system.random_background: expected true or false, got 3"),
+        ("mvs=file", "mvs.path must be set"),
+    ],
+)
+def test_values_of_the_wrong_kind_or_missing_name_the_key(override, message):
+    from sparsecraft.config import check_values
+    from sparsecraft.errors import ConfigError
+
+    overrides = ["+experiment=demo", override]
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        groups_only = [o for o in overrides if "." not in o.partition("=")[0]]
+        check_values(overlaid(overrides), compose_with(groups_only))
+    check_values(overlaid(["+experiment=demo", "trainer.max_steps=50.0"]), compose_with(["+experiment=demo"]))

@@ -117,3 +117,43 @@ def test_check_checkpoint_names_damaged_and_non_finite_files(tmp_path):
     path.write_bytes(b"not a zip archive")
     with pytest.raises(CheckpointError, match=r"last\.ckpt: the checkpoint cannot be read .*resume=false"):
         check_checkpoint(path)
+
+
+def test_sigterm_during_training_writes_the_checkpoint_and_exits_143(tmp_path):
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    env = dict(os.environ, SPARSECRAFT_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    overrides = ["trainer.max_steps=400", "callbacks.checkpoint.every_n_train_steps=1000"]
+    command = [sys.executable, "-m", "sparsecraft.run", *TINY, *overrides, f"hydra.run.dir={run_dir}"]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and process.poll() is None:
+        if (run_dir / "tb").exists() and any((run_dir / "tb").iterdir()):
+            break
+        time.sleep(0.2)
+    time.sleep(3)  # well into training, before any periodic checkpoint
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    assert "Traceback" not in stderr
+    line = [entry for entry in stderr.splitlines() if entry.startswith("sparsecraft: error:")][-1]
+    assert "SIGTERM during training" in line and "last.ckpt written" in line
+    step = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)[
+        "global_step"
+    ]
+    assert 0 < step < 400
+
+
+def test_checkpoints_and_cache_files_follow_the_umask(tmp_path):
+    from sparsecraft.scene.synthetic import _save_npz
+
+    previous = os.umask(0o027)
+    try:
+        AtomicCheckpointIO().save_checkpoint(checkpoint_with(1.0), tmp_path / "last.ckpt")
+        _save_npz(tmp_path / "cache.npz", {"a": torch.ones(2).numpy()})
+    finally:
+        os.umask(previous)
+    for name in ("last.ckpt", "cache.npz"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640, name

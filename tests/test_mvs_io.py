@@ -143,7 +143,7 @@ def test_make_config_from_mappings_and_names():
 # ------------------------------------------------------------------------------------ errors and cache
 def test_fewer_than_two_views_raise():
     scene = sphere_scene()
-    with pytest.raises(MVSError, match="at least 2 views"):
+    with pytest.raises(MVSError, match="at least 2 training views.*mvs=none"):
         extract_cues(scene, [1], PlaneSweepConfig())
 
 

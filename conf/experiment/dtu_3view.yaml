@@ -7,6 +7,8 @@ defaults:
 name: dtu_3view
 data:
   views: dtu_recon_set0
+  # Rendered views are scored on RegNeRF's 25 NVS test views (not all 46 held-out ones).
+  test_view_spec: dtu_nvs_test
   downscale: 1
 trainer:
   max_steps: 4000

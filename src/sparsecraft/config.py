@@ -160,3 +160,47 @@ def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experi
     cfg = merge_overlay(cfg, "preset", preset, user)
     cfg = scale_schedule(cfg, int(experiment.trainer.max_steps), levels)
     return merge_values(cfg, OmegaConf.from_dotlist(user))
+
+
+MISSING = object()
+
+
+def _leaves(node, prefix: str = ""):
+    """(dotted key, value) of every leaf of a config (``MISSING`` for ``???``), interpolations and
+    Hydra's own section left out."""
+    items = node.items_ex(resolve=False) if OmegaConf.is_dict(node) else enumerate(node)
+    for key, _ in items:
+        path = f"{prefix}{key}"
+        if path == "hydra" or OmegaConf.is_interpolation(node, key):
+            continue
+        if OmegaConf.is_missing(node, key):
+            yield path, MISSING
+            continue
+        value = node[key]
+        if OmegaConf.is_config(value):
+            yield from _leaves(value, f"{path}.")
+        else:
+            yield path, value
+
+
+def check_values(cfg, reference) -> None:
+    """Raise ConfigError naming the key when a value is missing (``???``) or of another kind than the
+    same key of ``reference`` (the config the same group choices give without the command line's
+    values): anything but a number where a number is expected, anything but a bool where a bool is.
+    Keys the reference leaves null or does not have are not checked."""
+    from sparsecraft.errors import ConfigError
+
+    expected = dict(_leaves(reference))
+    for key, value in _leaves(cfg):
+        if value is MISSING:
+            raise ConfigError(f"{key} must be set: it has no default (pass {key}=...)")
+        default = expected.get(key)
+        if default is None or default is MISSING or value is None:
+            continue
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        elif isinstance(default, int | float) and (
+            isinstance(value, bool) or not isinstance(value, int | float)
+        ):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")

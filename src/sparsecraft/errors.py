@@ -37,3 +37,11 @@ class EvaluationError(SparseCraftError):
 
 class NonFiniteError(SparseCraftError):
     """Training went non-finite (NaN or infinite loss, gradients or parameters) and cannot go on."""
+
+
+class Interrupted(SparseCraftError):
+    """The run was stopped by SIGTERM or SIGINT; ``exit_code`` is the shell's 128 + signal number."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code

@@ -137,9 +137,10 @@ class SparseCraftModel(nn.Module):
         *,
         cos_anneal_ratio: float,
         background_color: torch.Tensor,
+        between_chunks=None,
     ) -> dict:
         """Evaluation render of rays (..., 3) in chunks; returns rgb (..., 3), depth (...), normal (..., 3),
-        opacity (...)."""
+        opacity (...). ``between_chunks``: called before each chunk (may raise to stop)."""
         shape = origins.shape[:-1]
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified=False)
         out = render_rays_chunked(
@@ -147,6 +148,7 @@ class SparseCraftModel(nn.Module):
             directions.reshape(-1, 3),
             chunk=self.eval_chunk,
             termination_threshold=self.eval_termination,
+            between_chunks=between_chunks,
             **kwargs,
         )
         return {

@@ -17,8 +17,8 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sparsecraft.config import CONFIG_DIR, apply_overlays
-from sparsecraft.errors import CheckpointError, ConfigError, SparseCraftError
+from sparsecraft.config import CONFIG_DIR, apply_overlays, check_values
+from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, SparseCraftError
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.threads import cpu_threads
 
@@ -176,10 +176,18 @@ def print_summary(metrics: dict, output_dir: Path) -> None:
     table = Table(title=f"sparsecraft: {output_dir}")
     table.add_column("metric")
     table.add_column("value", justify="right")
+    notes = []
     for key in sorted(metrics):
         value = metrics[key]
+        if key.endswith("_unavailable"):  # a reason, kept in metrics.json for the reports
+            name = key.rpartition("/")[2].removesuffix("_unavailable")
+            notes.append(f"{name} not computed: {value}")
+            continue
         table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    for note in notes:
+        console.print(f"warning: {note}")
 
 
 def train(cfg: DictConfig) -> dict:
@@ -187,19 +195,35 @@ def train(cfg: DictConfig) -> dict:
     from hydra.core.hydra_config import HydraConfig
 
     hydra_config = HydraConfig.get()
+    choices = dict(hydra_config.runtime.choices)
+    task = list(hydra_config.overrides.task)
     cfg = apply_overlays(
-        cfg,
-        dict(hydra_config.runtime.choices),
-        list(hydra_config.overrides.task),
-        lambda overrides: compose(config_name="config", overrides=overrides),
+        cfg, choices, task, lambda overrides: compose(config_name="config", overrides=overrides)
     )
+    plain_choices = [o for o in task if o.partition("=")[0].lstrip("+") in set(choices)]
+    check_values(cfg, compose(config_name="config", overrides=plain_choices))
     with cpu_threads(cfg.get("num_threads")):
         log.info("torch CPU threads: %d", torch.get_num_threads())
         return _train(cfg, hydra_config)
 
 
+def interrupted(trainer, last: Path, signal_name: str, save: bool) -> Interrupted:
+    """The error that ends a run stopped by a signal, after writing ``last`` (during training)."""
+    import signal
+
+    if save:
+        trainer.save_checkpoint(last)
+    where = "training" if save else "testing"
+    return Interrupted(
+        f"{signal_name} during {where} at step {trainer.global_step}: checkpoint {last} "
+        f"{'written' if save else 'kept'}; the same command resumes",
+        128 + int(getattr(signal, signal_name)),
+    )
+
+
 def _train(cfg: DictConfig, hydra_config) -> dict:
     import lightning as L
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     from sparsecraft.callbacks.checkpoint_io import check_checkpoint
 
@@ -225,12 +249,22 @@ def _train(cfg: DictConfig, hydra_config) -> dict:
     timings = {"time/setup_s": time.time() - started}
     if cfg.fit:
         fit_started = time.time()
-        trainer.fit(system, datamodule=datamodule, ckpt_path=checkpoint)
+        try:
+            trainer.fit(system, datamodule=datamodule, ckpt_path=checkpoint)
+        except SIGTERMException:
+            raise interrupted(trainer, last, "SIGTERM", save=True) from None
+        if trainer.interrupted:  # Lightning turns Ctrl-C into a graceful end of fit
+            raise interrupted(trainer, last, "SIGINT", save=True)
         timings["time/fit_s"] = time.time() - fit_started
     metrics: dict = {"global_step": int(trainer.global_step)}
     if cfg.test:
         test_started = time.time()
-        trainer.test(system, datamodule=datamodule, verbose=False)
+        try:
+            trainer.test(system, datamodule=datamodule, verbose=False)
+        except SIGTERMException:
+            raise interrupted(trainer, last, "SIGTERM", save=False) from None
+        if trainer.interrupted:
+            raise interrupted(trainer, last, "SIGINT", save=False)
         metrics.update(system.test_summary())
         timings["time/test_s"] = time.time() - test_started
     exporter = callbacks.get("mesh_export")
@@ -275,7 +309,7 @@ def main(cfg: DictConfig) -> float | None:
             output_dir = Path(HydraConfig.get().runtime.output_dir)
             atomic_write_text(output_dir / "error.txt", message + "\n")
             return None
-        sys.exit(2)
+        sys.exit(getattr(error, "exit_code", 2))
     return metrics.get("test/psnr")
 
 

@@ -293,6 +293,7 @@ class SparseCraftSystem(L.LightningModule):
             directions.to(self.device),
             cos_anneal_ratio=self.current_cos_anneal_ratio(),
             background_color=torch.full((3,), background, device=self.device),
+            between_chunks=self.stop_on_sigterm,
         )
         bad = int((~torch.isfinite(out["rgb"])).any(dim=-1).sum())
         if bad:
@@ -303,6 +304,14 @@ class SparseCraftSystem(L.LightningModule):
         out["rgb"] = out["rgb"].clamp(0, 1)
         out["gt"] = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
         return out
+
+    def stop_on_sigterm(self) -> None:
+        """Stop a view's render within a chunk of SIGTERM (Lightning checks only between views, and one
+        view of a large network takes minutes on a CPU)."""
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+        if getattr(self._trainer, "received_sigterm", False):
+            raise SIGTERMException
 
     def validation_step(self, batch, batch_idx):
         scene = self.trainer.datamodule.val_scene

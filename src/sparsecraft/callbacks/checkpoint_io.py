@@ -1,8 +1,10 @@
-"""Checkpoints written atomically (a SIGKILL during a save never leaves a truncated ``last.ckpt``), never
-with a non-finite value, and checked before a run resumes from one."""
+"""Checkpoints written atomically (a SIGKILL during a save never leaves a truncated ``last.ckpt``) by the
+one writer (:func:`sparsecraft.scene.io.atomic_write_bytes`, so with the umask's mode), never with a
+non-finite value, and checked before a run resumes from one."""
 
 from __future__ import annotations
 
+import io
 import os
 import zipfile
 from pathlib import Path
@@ -11,6 +13,7 @@ import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from sparsecraft.errors import CheckpointError, NonFiniteError
+from sparsecraft.scene.io import atomic_write_bytes
 
 
 def _tensors(value, prefix: str):
@@ -66,16 +69,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                 f"step {checkpoint.get('global_step')}: refusing to write a non-finite checkpoint "
                 f"({len(bad)} tensors, e.g. {bad[0]}); {kept}"
             )
-        temporary = path.with_name(f".{path.name}.tmp")
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if not os.access(path.parent, os.W_OK):
-                raise PermissionError(13, "Permission denied", str(path.parent))
-            super().save_checkpoint(checkpoint, temporary, storage_options)
-            os.replace(temporary, path)
+            atomic_write_bytes(path, buffer.getvalue())
         except OSError as error:
-            if temporary.exists():
-                temporary.unlink()
             reason = error.strerror or str(error)
             raise CheckpointError(
                 f"cannot write the checkpoint {path}: {reason} (folder {path.parent}); make it writable "

@@ -138,7 +138,11 @@ def extract_cues(scene, views: Sequence[int] | None = None, cfg=None, **override
     cfg = make_config(cfg, **overrides)
     positions = list(range(scene.num_views)) if views is None else [int(v) for v in views]
     if len(positions) < 2:
-        raise MVSError(f"{cfg.backend}: MVS needs at least 2 views, got {len(positions)} ({positions})")
+        named = [int(scene.view_ids[p]) for p in positions if 0 <= p < scene.num_views]
+        raise MVSError(
+            f"{cfg.backend}: MVS needs at least 2 training views, got {len(positions)} (view {named}); "
+            "give more views (data.views=...) or train without cues (mvs=none)"
+        )
     selected = scene.select(positions)
     check_baseline(selected, cfg.backend)
     view_ids = [int(v) for v in selected.view_ids]

@@ -290,9 +290,11 @@ def render_rays_chunked(
     inv_s: torch.Tensor | float,
     *,
     chunk: int = 2048,
+    between_chunks: Callable[[], None] | None = None,
     **render_kwargs: Any,
 ) -> dict[str, Any]:
-    """``render_rays`` over chunks of ``chunk`` rays without autograd, for evaluation.
+    """``render_rays`` over chunks of ``chunk`` rays without autograd, for evaluation. ``between_chunks``
+    is called before each chunk (it may raise to stop a long render, e.g. on SIGTERM).
 
     Returns the per-ray outputs concatenated (PER_RAY_KEYS) and the sample counts summed; per-sample
     tensors are dropped. An ``sdf_fn`` that differentiates with autograd must re-enable grad itself.
@@ -302,6 +304,8 @@ def render_rays_chunked(
     parts: dict[str, list[torch.Tensor]] = {key: [] for key in PER_RAY_KEYS}
     counts = dict.fromkeys(COUNT_KEYS, 0)
     for begin in range(0, origins.shape[0], chunk):
+        if between_chunks is not None:
+            between_chunks()
         result = render_rays(
             origins[begin : begin + chunk],
             directions[begin : begin + chunk],

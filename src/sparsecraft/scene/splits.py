@@ -29,6 +29,8 @@ NAMED_SPLITS: dict[str, list[int]] = {
     "dtu_nvs_3": list(DTU_NVS_TRAIN_ORDER[:3]),
     "dtu_nvs_6": list(DTU_NVS_TRAIN_ORDER[:6]),
     "dtu_nvs_9": list(DTU_NVS_TRAIN_ORDER[:9]),
+    # The 25 views RegNeRF's protocol tests on (of DTU's 49): neither training nor excluded views.
+    "dtu_nvs_test": [v for v in range(49) if v not in DTU_NVS_TRAIN_ORDER and v not in DTU_NVS_EXCLUDED],
 }
 
 ViewSpec = str | int | Sequence[int] | None

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ import torch.nn.functional as F
 
 from sparsecraft.errors import SceneError, ViewSelectionError
 from sparsecraft.scene.cameras import image_rays, intrinsics_matrix, look_at, similarity_matrix
+from sparsecraft.scene.io import atomic_write_bytes
 from sparsecraft.scene.scene import GroundTruth, Scene
 from sparsecraft.scene.sdf_shapes import (
     IDENTITY,
@@ -764,16 +764,10 @@ def _digest(key: dict) -> str:
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write an npz atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez(stream, **arrays)
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.remove(temporary)
+    """Write an npz atomically (:func:`sparsecraft.scene.io.atomic_write_bytes`)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _load_npz(path: Path, required: set[str]) -> dict[str, np.ndarray] | None:
