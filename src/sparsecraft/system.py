@@ -340,6 +340,9 @@ class SparseCraftSystem(L.LightningModule):
 
     def on_test_epoch_start(self) -> None:
         self.test_results = []
+        lpips_model = getattr(self.trainer.datamodule, "lpips_model", None)
+        if lpips_model is not None:  # VGG on the renders' device, not the images moved to the CPU
+            lpips_model.to(self.device)
 
     def test_summary(self) -> dict[str, float]:
         """Mean of every numeric per-view test metric, prefixed ``test/``."""

@@ -24,6 +24,12 @@ log = logging.getLogger(__name__)
 CARVE_MODES = ("auto", "hull", "seen", "none")
 
 
+def check_carve_mode(mode: str) -> str:
+    if mode not in CARVE_MODES:
+        raise ConfigError(f"callbacks.mesh_export.carve must be one of {CARVE_MODES}, got {mode!r}")
+    return mode
+
+
 def export_model_mesh(model, resolution: int, coarse_resolution: int | None, device, region=None) -> Mesh:
     """Scene-frame mesh of a SparseCraftModel with FD normals and diffuse vertex colours.
 
@@ -46,9 +52,7 @@ def constrained_region(scene, mode: str, trained_on_masks: bool, device):
     from sparsecraft.eval.dtu import dilate_masks
     from sparsecraft.scene.visual_hull import in_visual_hull
 
-    if mode not in CARVE_MODES:
-        raise ConfigError(f"callbacks.mesh_export.carve must be one of {CARVE_MODES}, got {mode!r}")
-    if mode == "none":
+    if check_carve_mode(mode) == "none":
         return None
     if mode == "auto":
         mode = "hull" if trained_on_masks else "seen"
@@ -110,13 +114,9 @@ class MeshExport(L.Callback):
         self.preview_resolution = preview_resolution
         self.clean = clean
         self.min_component_faces = min_component_faces
-        if carve not in CARVE_MODES:
-            raise ConfigError(f"callbacks.mesh_export.carve must be one of {CARVE_MODES}, got {carve!r}")
-        self.carve = carve
+        self.carve = check_carve_mode(carve)  # fails before training, not after it
         self.world_path: Path | None = None
         self.scene_mesh: Mesh | None = None
-        self.clean_scene_mesh: Mesh | None = None
-        self.clean_stats: dict = {}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
@@ -161,11 +161,10 @@ class MeshExport(L.Callback):
         self.world_path = write_mesh_atomic(world, self.output_dir / "mesh_world.ply")
         log.info("mesh: %d vertices, %d faces -> %s", len(mesh.vertices), len(mesh.faces), self.world_path)
         if self.clean:
-            cleaned, _, self.clean_stats = clean_mesh(mesh, scene, self.min_component_faces)
+            cleaned, _, stats = clean_mesh(mesh, scene, self.min_component_faces)
             if cleaned.is_empty:
-                log.warning("mesh cleaning kept no face (%s): no cleaned mesh written", self.clean_stats)
+                log.warning("mesh cleaning kept no face (%s): no cleaned mesh written", stats)
             else:
-                self.clean_scene_mesh = cleaned
                 write_mesh_atomic(cleaned, self.output_dir / "mesh_scene_clean.ply")
                 path = write_mesh_atomic(
                     cleaned.transformed(scene.scene_to_world.numpy()),
