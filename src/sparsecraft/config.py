@@ -135,6 +135,12 @@ def scale_schedule(cfg, experiment_max_steps: int, experiment_levels: dict[str, 
 OVERLAY_GROUPS = ("debug", "protocol", "preset")
 
 
+def plain_group_choices(task_overrides: list[str], groups: set[str]) -> list[str]:
+    """The command line's group choices without the overlay groups: what composes the experiment as
+    it is defined, before debug / protocol / preset and the user's values."""
+    return [o for o in task_overrides if o.partition("=")[0].lstrip("+") in groups - set(OVERLAY_GROUPS)]
+
+
 def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experiment: Callable):
     """The debug, protocol and preset overlays, in that order, on top of the composed experiment, then
     the user's own values.
@@ -151,10 +157,7 @@ def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experi
     preset = choices.get("preset")
     if not preset:
         return cfg
-    plain_choices = [
-        o for o in task_overrides if o.partition("=")[0].lstrip("+") in groups - set(OVERLAY_GROUPS)
-    ]
-    experiment = compose_experiment(plain_choices)
+    experiment = compose_experiment(plain_group_choices(task_overrides, groups))
     levels = {key: OmegaConf.select(experiment, key) for key in LEVEL_STEP_KEYS.values()}
     # The user's values count for the step count the schedule is scaled to, and win after the scaling.
     cfg = merge_overlay(cfg, "preset", preset, user)

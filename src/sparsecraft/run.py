@@ -17,7 +17,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sparsecraft.config import CONFIG_DIR, apply_overlays, check_values
+from sparsecraft.config import CONFIG_DIR, apply_overlays, check_values, plain_group_choices
 from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, SparseCraftError
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.threads import cpu_threads
@@ -200,8 +200,7 @@ def train(cfg: DictConfig) -> dict:
     cfg = apply_overlays(
         cfg, choices, task, lambda overrides: compose(config_name="config", overrides=overrides)
     )
-    plain_choices = [o for o in task if o.partition("=")[0].lstrip("+") in set(choices)]
-    check_values(cfg, compose(config_name="config", overrides=plain_choices))
+    check_values(cfg, compose(config_name="config", overrides=plain_group_choices(task, set(choices))))
     with cpu_threads(cfg.get("num_threads")):
         log.info("torch CPU threads: %d", torch.get_num_threads())
         return _train(cfg, hydra_config)
