@@ -27,6 +27,8 @@ num_threads: null
 # Resume from <run dir>/checkpoints/last.ckpt when it exists (the same command continues a killed run).
 resume: true
 fit: true
+# Serve the browser viewer (callbacks.viewer: host, port, render size) while the run trains.
+viewer: false
 test: true
 export_mesh: true
 # Resolution of the mesh used for Chamfer metrics on synthetic scenes (the exported mesh's own

@@ -238,3 +238,17 @@ def test_values_of_the_wrong_kind_or_missing_name_the_key(override, message):
         groups_only = [o for o in overrides if "." not in o.partition("=")[0]]
         check_values(overlaid(overrides), compose_with(groups_only))
     check_values(overlaid(["+experiment=demo", "trainer.max_steps=50.0"]), compose_with(["+experiment=demo"]))
+
+
+def test_a_view_spec_may_be_a_count_a_list_or_a_name():
+    from sparsecraft.config import check_values
+
+    reference = compose_with(["+experiment=colmap_custom"])
+    assert reference.data.views == 3
+    for spec in ("data.views=coverage:3", "data.views=[4,9,17]", "data.views=dtu_recon_set0"):
+        cfg = overlaid(["+experiment=colmap_custom", "data.root=x", spec])
+        check_values(cfg, reference)
+    assert (
+        overlaid(["+experiment=colmap_custom", "data.root=x", "data.views=coverage:3"]).data.views
+        == "coverage:3"
+    )

@@ -296,7 +296,8 @@ def test_run_scores_a_mesh_with_the_dtu_protocol(tmp_path):
 
     from sparsecraft.errors import ConfigError
     from sparsecraft.export.mesh import Mesh
-    from sparsecraft.run import dtu_metrics, scan_number
+    from sparsecraft.run import dtu_metrics
+    from sparsecraft.scene.dtu import scan_number
     from sparsecraft.scene.scene import Scene
     from sparsecraft.scene.synthetic import world_extrinsics
 
@@ -333,6 +334,11 @@ def test_run_scores_a_mesh_with_the_dtu_protocol(tmp_path):
     assert len(cleaned.faces) == metrics["dtu/clean_faces_out"]
     assert np.linalg.norm(cleaned.vertices - CENTRE_MM, axis=1).max() < scale * 0.5 * 1.01
 
+    # One rule for the scan number, here and in the report tables.
     assert scan_number(37, "/data/anything") == 37
+    assert scan_number("scan40", None) == 40 and scan_number("40", None) == 40
+    assert scan_number(None, "/data/dtu/scan24") == 24 and scan_number(None, "/data/dtu_scan24") == 24
+    assert scan_number(None, "/data/scan9_set/scan24") == 24 and scan_number(None, "/data/dtu_bunny") is None
+    unnamed = SimpleNamespace(train_scene=scene, scan=None, root=str(tmp_path / "dtu_bunny"))
     with pytest.raises(ConfigError, match="data.scan"):
-        scan_number(None, "/data/dtu_bunny")
+        dtu_metrics(sphere, unnamed, str(eval_folder), tmp_path / "run", "raster")

@@ -73,16 +73,6 @@ def test_scene_frame_cameras_and_projection(scan24):
         assert np.all(camera[:, 2] > 0)
 
 
-@pytest.fixture
-def single_thread():
-    """The hull code issues many small tensor ops per view; on a busy shared CPU, intra-op thread
-    synchronisation costs more than it saves (measured ~10x), so run them on one thread."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def test_visual_hull_of_all_masks_reprojects_onto_every_mask(scan24, single_thread):
     occupancy = carve_visual_hull(scan24.masks, scan24.intrinsics, scan24.scene_to_camera, resolution=64)
     fraction = float(occupancy.float().mean())

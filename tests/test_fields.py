@@ -27,13 +27,7 @@ SMALL_GRID = dict(n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base
                   finest_resolution=32)  # fmt: skip
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """These tensors are small; on a shared 2-core machine one thread avoids oversubscription stalls."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def randomise_grid(field: SDFField, scale: float = 0.5) -> None:

@@ -25,13 +25,7 @@ DTU_RESOLUTIONS = [4, 5, 6, 8, 9, 11, 14, 17, 21, 25, 30, 37, 45, 55, 67, 82, 10
                    274, 335, 410, 501, 613, 749, 916, 1120, 1370, 1675, 2048]  # fmt: skip
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Small tensors: on a shared 2-core machine one thread avoids oversubscription stalls."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def brute_force_encoding(grid: HashGrid, points: np.ndarray) -> np.ndarray:

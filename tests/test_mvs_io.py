@@ -281,7 +281,8 @@ def test_points_outside_the_unit_sphere_are_dropped(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- COLMAP
 def test_colmap_dense_without_cuda_suggests_patchmatch():
-    pycolmap = pytest.importorskip("pycolmap")
+    import pycolmap
+
     if pycolmap.has_cuda:
         pytest.skip("this pycolmap has CUDA: colmap_dense can run here")
     with pytest.raises(MVSError, match="patchmatch"):
@@ -289,7 +290,6 @@ def test_colmap_dense_without_cuda_suggests_patchmatch():
 
 
 def test_colmap_sparse_triangulates_the_sphere():
-    pytest.importorskip("pycolmap")
     texture = (50.0, 3.0)  # fine, contrasted blobs: SIFT finds hundreds of features per view
     scene = sphere_scene(size=(400, 300), azimuths=(-12.0, 0.0, 12.0), texture=texture)
     cues = extract_cues(scene, None, ColmapSparseConfig(min_points=50, num_threads=2))
@@ -317,7 +317,6 @@ def primitives_scene(tmp_path_factory):
 
 
 def test_colmap_sparse_on_the_synthetic_scene(primitives_scene):
-    pytest.importorskip("pycolmap")
     cues = extract_cues(primitives_scene, None, ColmapSparseConfig(min_points=50, num_threads=2))
     distance = primitives_scene.ground_truth.sdf(cues.points.double()).abs()
     print(
@@ -347,31 +346,39 @@ def test_mvs_command_writes_a_world_frame_ply(tmp_path):
     assert main(["data=dtu:/work/shared/data/dtu_scan24", "colour=1"]) == 2
 
 
-def test_prepare_recovers_poses_up_to_a_similarity(tmp_path):
-    pytest.importorskip("pycolmap")
+def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_path):
+    """Ten neighbouring views of the built-in scene, as photos without cameras: SfM registers all of
+    them, and after the similarity that best maps the centres, centres, rotations and focal agree."""
     from PIL import Image
 
     from sparsecraft.prepare import main
     from sparsecraft.scene.colmap import load_colmap
+    from sparsecraft.scene.synthetic import make_synthetic_scene
 
-    texture = (50.0, 3.0)
-    truth = sphere_scene(size=(320, 240), azimuths=tuple(range(-35, 36, 10)), texture=texture)
+    truth = make_synthetic_scene(
+        width=320, height=240, views=list(range(22, 32)), cache_dir=tmp_path / "cache"
+    )
     photos = tmp_path / "photos"
     photos.mkdir()
     for name, image in zip(truth.names, truth.images):
         Image.fromarray((image.numpy() * 255).round().astype(np.uint8)).save(photos / name)
-    assert main([f"images={photos}", f"out={tmp_path / 'scene'}", "camera_model=PINHOLE"]) == 0
-    assert (tmp_path / "scene" / "sparse" / "0").is_dir() and len(
-        list((tmp_path / "scene" / "images").iterdir())
-    ) == 8
+    assert main([f"images={photos}", f"out={tmp_path / 'scene'}"]) == 0
+    assert (tmp_path / "scene" / "sparse" / "0").is_dir()
+    assert len(list((tmp_path / "scene" / "images").iterdir())) == 10
     recovered = load_colmap(tmp_path / "scene")
     assert recovered.names == truth.names
-    # Camera centres agree with the truth up to a similarity (SfM fixes no gauge).
+    # SfM fixes no gauge: compare after the least-squares similarity of the camera centres.
     estimated = camera_centres_world(recovered)
-    expected = truth.camera_centres_scene
-    aligned = align_similarity(estimated, expected)
+    expected = camera_centres_world(truth)
+    aligned, rotation = align_similarity(estimated, expected)
     spread = (expected - expected.mean(0)).norm(dim=-1).mean()
-    assert (aligned - expected).norm(dim=-1).max() < 0.01 * spread
+    assert (aligned - expected).norm(dim=-1).max() < 0.02 * spread
+    in_truth_frame = recovered.world_to_camera[:, :3, :3] @ rotation.T
+    relative = truth.world_to_camera[:, :3, :3] @ in_truth_frame.transpose(1, 2)
+    cosines = ((relative.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
+    assert torch.rad2deg(torch.arccos(cosines)).max() < 1.5
+    focal_ratio = recovered.intrinsics[:, 0, 0] / truth.intrinsics[:, 0, 0]
+    assert (focal_ratio - 1).abs().max() < 0.03
     assert main([f"images={tmp_path / 'nothing'}", f"out={tmp_path / 'x'}"]) == 2
 
 
@@ -380,8 +387,9 @@ def camera_centres_world(scene) -> torch.Tensor:
     return -(rotation.transpose(1, 2) @ translation[..., None])[..., 0]
 
 
-def align_similarity(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """source (N, 3) mapped by the least-squares similarity onto target (N, 3) (Umeyama's closed form)."""
+def align_similarity(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """source (N, 3) mapped by the least-squares similarity onto target (N, 3) (Umeyama's closed form),
+    and the similarity's rotation (3, 3)."""
     mu_s, mu_t = source.mean(0), target.mean(0)
     a, b = source - mu_s, target - mu_t
     u, sigma, vt = torch.linalg.svd(b.T @ a / len(a))
@@ -389,7 +397,7 @@ def align_similarity(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     sign[2] = torch.sign(torch.linalg.det(u @ vt))
     rotation = u @ torch.diag(sign) @ vt
     scale = (sigma * sign).sum() / a.pow(2).sum(-1).mean()
-    return (scale * a @ rotation.T) + mu_t
+    return (scale * a @ rotation.T) + mu_t, rotation
 
 
 # ---------------------------------------------------------------------------------------------- file modes

@@ -18,9 +18,9 @@ from sparsecraft.scene.dtu import load_dtu
 from sparsecraft.scene.io import write_image_atomic
 from sparsecraft.scene.mvsnet import (
     DEFAULT_DEPTH_NUM,
+    camera_sphere_depths,
     load_mvsnet,
     parse_cam_file,
-    sphere_depth_range,
     write_mvsnet,
 )
 from sparsecraft.scene.scene import Scene
@@ -71,7 +71,7 @@ def test_png_round_trip_is_exact(written, synthetic):
     assert torch.equal(loaded.masks, synthetic.masks)
     assert loaded.metadata["format"] == "mvsnet"
     torch.testing.assert_close(
-        loaded.metadata["depth_range"], sphere_depth_range(synthetic), rtol=1e-12, atol=0
+        loaded.metadata["depth_range"], camera_sphere_depths(synthetic), rtol=1e-12, atol=0
     )
 
 

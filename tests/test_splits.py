@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from sparsecraft.errors import ViewSelectionError
@@ -106,3 +107,49 @@ def test_a_scene_folder_loader_without_a_folder_names_the_keys():
     datamodule = SceneDataModule(scene_loader=partial(load_dtu, cameras_file="cameras_sphere.npz"))
     with pytest.raises(ConfigError, match="data.root is not set.*data.dataset_root"):
         datamodule.load_scene()
+
+
+def ring(count: int, elevation_deg: float = 30.0, step_deg: float = 10.0) -> np.ndarray:
+    azimuths = np.radians(np.arange(count) * step_deg)
+    elevation = np.radians(elevation_deg)
+    return np.stack(
+        [
+            np.cos(azimuths) * np.cos(elevation),
+            np.sin(azimuths) * np.cos(elevation),
+            np.full(count, np.sin(elevation)),
+        ],
+        axis=1,
+    )
+
+
+def angles_deg(directions: np.ndarray, chosen: list[int]) -> np.ndarray:
+    unit = directions[chosen] / np.linalg.norm(directions[chosen], axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(unit @ unit.T, -1, 1)))
+
+
+def test_coverage_views_start_central_and_spread_within_the_stereo_angle():
+    directions = ring(13)  # azimuths 0..120 degrees, 10 apart (~8.7 degrees of angle at 30 elevation)
+    chosen = splits.coverage_views(directions, 3, max_angle_deg=25.0)
+    assert chosen[0] == 6  # the middle of the arc
+    angles = angles_deg(directions, chosen)
+    np.fill_diagonal(angles, np.inf)
+    assert (angles.min(axis=1) <= 25.0).all()  # each view has a stereo partner
+    assert (
+        np.isfinite(angles).sum() == 6 and angles[np.isfinite(angles)].max() > 34.0
+    )  # spread: 40 of azimuth
+    # A wider stereo angle spreads further; one view is the central one.
+    assert sorted(splits.coverage_views(directions, 3, max_angle_deg=60.0)) == [0, 6, 12]
+    assert splits.coverage_views(directions, 1) == [6]
+
+
+def test_coverage_is_a_view_spec_that_needs_the_cameras():
+    directions = ring(13)
+    assert splits.resolve_views("coverage:3", 13, directions) == splits.coverage_views(directions, 3)
+    train = splits.resolve_views("coverage:3", 13, directions)
+    assert splits.test_views("coverage:3", 13, directions) == [v for v in range(13) if v not in train]
+    with pytest.raises(ViewSelectionError, match="needs the scene's cameras"):
+        splits.resolve_views("coverage:3", 13)
+    with pytest.raises(ViewSelectionError, match="coverage:N"):
+        splits.resolve_views("coverage:three", 13, directions)
+    with pytest.raises(ViewSelectionError, match="cannot pick 20 views"):
+        splits.resolve_views("coverage:20", 13, directions)

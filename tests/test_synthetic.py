@@ -16,13 +16,7 @@ WIDTH, HEIGHT = 160, 120
 VIEWS = [23, 24, 33]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    # Tiny tensors on a shared 2-core machine: one thread avoids oversubscription stalls.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module", params=syn.synthetic_scene_names())

@@ -1,3 +1,7 @@
+stage_progress:
+  # One line per update across the stages (cues, training, mesh, test views) with their ETAs. First, so
+  # that the training stage ends before the mesh export (at the end of training) begins.
+  _target_: sparsecraft.callbacks.StageProgress
 progressive:
   _target_: sparsecraft.callbacks.ProgressiveSchedule
   sdf_levels:
@@ -55,3 +59,11 @@ progress_bar:
   # Redraws per second. Lightning's default of 100 redraws the bar after every step, which took 14% of
   # the demo's training time on 2 cores.
   refresh_rate: 4
+viewer:
+  # Used when viewer=true: the browser viewer of sparsecraft.view, serving while the run trains.
+  _target_: sparsecraft.callbacks.LiveViewer
+  host: 127.0.0.1
+  port: 8080
+  render_height: 120
+  mesh_resolution: 96
+  loss_every_n_steps: 10

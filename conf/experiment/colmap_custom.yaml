@@ -12,7 +12,8 @@ data:
   max_test_views: 8
 trainer:
   max_steps: 30000
-  val_check_interval: 2500
+  # Eight validation renders per run, as the DTU experiments have (each is a full test-size view).
+  val_check_interval: 3750
 callbacks:
   # 31 level steps end at ~78% of the run, as the DTU configs' 100 steps of 4000.
   progressive:

@@ -186,6 +186,11 @@ def _leaves(node, prefix: str = ""):
             yield path, value
 
 
+# Keys whose value may be of several kinds (a view spec: a count, a list, a split name, coverage:N);
+# ``scene.splits.resolve_views`` checks them, naming the spec.
+SEVERAL_KINDS = frozenset({"data.views", "data.test_view_spec"})
+
+
 def check_values(cfg, reference) -> None:
     """Raise ConfigError naming the key when a value is missing (``???``) or of another kind than the
     same key of ``reference`` (the config the same group choices give without the command line's
@@ -198,7 +203,7 @@ def check_values(cfg, reference) -> None:
         if value is MISSING:
             raise ConfigError(f"{key} must be set: it has no default (pass {key}=...)")
         default = expected.get(key)
-        if default is None or default is MISSING or value is None:
+        if default is None or default is MISSING or value is None or key in SEVERAL_KINDS:
             continue
         if isinstance(default, bool):
             if not isinstance(value, bool):

@@ -31,6 +31,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from sparsecraft.errors import EvaluationError, SparseCraftError
+from sparsecraft.scene.dtu import scan_number
 
 if TYPE_CHECKING:
     from sparsecraft.eval.published import AblationColumn
@@ -164,24 +165,6 @@ def read_yaml_mapping(path: Path) -> dict:
     return loaded if isinstance(loaded, dict) else {}
 
 
-def scan_number(data: dict) -> int | None:
-    """The DTU scan of a ``data`` config node: ``data.scan``, else ``scan<N>`` in ``data.root``."""
-    scan = data.get("scan")
-    if isinstance(scan, int) and not isinstance(scan, bool):
-        return scan
-    if isinstance(scan, str):
-        match = re.fullmatch(r"(?:scan)?(\d+)", scan.strip())
-        if match:
-            return int(match.group(1))
-    root = data.get("root")
-    if isinstance(root, str):
-        # The last match: the scene folder is the innermost one (``/data/dtu/scan24``).
-        found = re.findall(r"scan(\d+)", root)
-        if found:
-            return int(found[-1])
-    return None
-
-
 def nvs_view_count(views, name) -> int | None:
     """3 / 6 / 9 for a run of the DTU novel-view protocol (``data.views=dtu_nvs_N``), else None.
 
@@ -210,9 +193,9 @@ def read_run(run_dir: Path) -> RunInfo:
     choices = (hydra_config.get("runtime") or {}).get("choices") or {}
     data = config.get("data") if isinstance(config.get("data"), dict) else {}
     name = config.get("name")
-    scan = scan_number(data)
+    scan = scan_number(data.get("scan"), data.get("root") if isinstance(data.get("root"), str) else None)
     if scan is None:  # run.py records the scan its DTU evaluation used (runs without Hydra's files)
-        scan = scan_number({"scan": metrics.get("dtu/scan")})
+        scan = scan_number(metrics.get("dtu/scan"), None)
     return RunInfo(
         path=run_dir,
         metrics=metrics,

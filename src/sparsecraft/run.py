@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sparsecraft.config import CONFIG_DIR, apply_overlays, check_values, plain_group_choices
 from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, SparseCraftError
+from sparsecraft.progress import STAGES, RunProgress
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.threads import cpu_threads
 
@@ -80,7 +81,7 @@ def build(cfg: DictConfig):
     ]
     callbacks = {}
     for key, node in (cfg.get("callbacks") or {}).items():
-        if node is None:
+        if node is None or (key == "viewer" and not cfg.get("viewer", False)):
             continue
         callback = instantiate_node(node, f"callbacks.{key}")
         if isinstance(callback, L.pytorch.callbacks.LearningRateMonitor) and not loggers:
@@ -119,21 +120,6 @@ def mesh_metrics(scene_mesh, datamodule, samples: int) -> dict[str, float]:
     return {f"mesh/{key}": float(value) for key, value in scores.items()}
 
 
-def scan_number(scan, root) -> int:
-    """The DTU scan of a run: ``data.scan``, else the ``scan<N>`` in the data folder's name."""
-    import re
-
-    if scan is not None:
-        return int(scan)
-    found = re.search(r"scan(\d+)", Path(str(root or "")).name)
-    if found is None:
-        raise ConfigError(
-            f"evaluation.dtu_eval_dir is set but the scan number is unknown: set data.scan "
-            f"(the folder name {root!r} holds no 'scan<N>')"
-        )
-    return int(found.group(1))
-
-
 def dtu_metrics(
     scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend: str, face_test: str = "faces"
 ) -> dict:
@@ -142,11 +128,17 @@ def dtu_metrics(
     against the official files in ``eval_dir``. Returns ``dtu/*`` scores."""
     from sparsecraft.eval.dtu import clean_dtu_mesh, evaluate_dtu
     from sparsecraft.export.mesh import Mesh, write_mesh_atomic
+    from sparsecraft.scene.dtu import scan_number
 
     train = datamodule.train_scene
     if train.masks is None:
         raise ConfigError("evaluation.dtu_eval_dir needs the object masks of the training views (mask/)")
     scan = scan_number(datamodule.scan, datamodule.root)
+    if scan is None:
+        raise ConfigError(
+            f"evaluation.dtu_eval_dir is set but the scan number is unknown: set data.scan "
+            f"(the folder {datamodule.root!r} holds no 'scan<N>')"
+        )
     projections = (train.intrinsics @ train.scene_to_camera[:, :3, :]).double().numpy()
     cleaned = clean_dtu_mesh(
         scene_mesh.vertices,
@@ -188,6 +180,13 @@ def print_summary(metrics: dict, output_dir: Path) -> None:
     console.print(table)
     for note in notes:
         console.print(f"warning: {note}")
+    mesh = metrics.get("mesh/path")
+    if mesh and mesh != "none":
+        console.print(f"mesh:        {mesh}")
+    console.print(f"metrics:     {output_dir / 'metrics.json'}")
+    if (output_dir / "tb").is_dir():
+        console.print(f"TensorBoard: tensorboard --logdir {output_dir / 'tb'}")
+    console.print(f"viewer:      python -m sparsecraft.view {output_dir}")
 
 
 def train(cfg: DictConfig) -> dict:
@@ -201,9 +200,20 @@ def train(cfg: DictConfig) -> dict:
         cfg, choices, task, lambda overrides: compose(config_name="config", overrides=overrides)
     )
     check_values(cfg, compose(config_name="config", overrides=plain_group_choices(task, set(choices))))
-    with cpu_threads(cfg.get("num_threads")):
+    with cpu_threads(cfg.get("num_threads")), RunProgress(run_stages(cfg)):
         log.info("torch CPU threads: %d", torch.get_num_threads())
         return _train(cfg, hydra_config)
+
+
+def run_stages(cfg: DictConfig) -> tuple[str, ...]:
+    """The stages this run goes through, in order (the names of ``sparsecraft.progress.STAGES``)."""
+    wanted = {
+        "cues": bool(cfg.get("mvs")) and "_target_" in cfg.mvs,
+        "training": bool(cfg.fit),
+        "mesh": bool(cfg.export_mesh) and bool((cfg.get("callbacks") or {}).get("mesh_export")),
+        "test views": bool(cfg.test),
+    }
+    return tuple(stage for stage in STAGES if wanted[stage])
 
 
 def interrupted(trainer, last: Path, signal_name: str, save: bool) -> Interrupted:

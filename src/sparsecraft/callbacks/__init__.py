@@ -3,14 +3,18 @@
 from sparsecraft.callbacks.checkpoint_io import AtomicCheckpointIO
 from sparsecraft.callbacks.mesh_export import MeshExport
 from sparsecraft.callbacks.occupancy import OccupancyUpdate
+from sparsecraft.callbacks.progress import StageProgress
 from sparsecraft.callbacks.progressive import ProgressiveSchedule
+from sparsecraft.callbacks.viewer import LiveViewer
 from sparsecraft.callbacks.visuals import TestRenders, ValidationImages
 
 __all__ = [
     "AtomicCheckpointIO",
+    "LiveViewer",
     "MeshExport",
     "OccupancyUpdate",
     "ProgressiveSchedule",
+    "StageProgress",
     "TestRenders",
     "ValidationImages",
 ]

@@ -9,6 +9,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from sparsecraft import progress
 from sparsecraft.errors import ConfigError
 from sparsecraft.export.mesh import (
     Mesh,
@@ -30,15 +31,18 @@ def check_carve_mode(mode: str) -> str:
     return mode
 
 
-def export_model_mesh(model, resolution: int, coarse_resolution: int | None, device, region=None) -> Mesh:
+def export_model_mesh(
+    model, resolution: int, coarse_resolution: int | None, device, region=None, on_block=None
+) -> Mesh:
     """Scene-frame mesh of a SparseCraftModel with FD normals and diffuse vertex colours.
 
     region: None, or points (P, 3) -> (P,) bool, the part of space where the SDF is trusted; outside
-    it the SDF is raised to at least one fine voxel, so no surface is extracted there."""
+    it the SDF is raised to at least one fine voxel, so no surface is extracted there.
+    on_block: the fine pass's progress, see ``export.mesh.marching_cubes_blocks``."""
     sdf_fn = model.sdf_field.sdf
     if region is not None:
         sdf_fn = carved_sdf(sdf_fn, region, 2.0 * model.radius / resolution)
-    mesh = extract_mesh(sdf_fn, model.radius, resolution, coarse_resolution, device=device)
+    mesh = extract_mesh(sdf_fn, model.radius, resolution, coarse_resolution, device=device, on_block=on_block)
     return attach_normals_and_colours(mesh, model.geometry, model.radiance_field.diffuse_rgb, device=device)
 
 
@@ -147,10 +151,16 @@ class MeshExport(L.Callback):
         """Extract, colour and write the mesh of the datamodule's training scene; returns the world-frame
         PLY path (None if empty)."""
         pl_module.eval()
+        progress.begin("mesh")
         scene = datamodule.train_scene
         region = constrained_region(scene, self.carve, bool(datamodule.use_masks), pl_module.device)
         mesh = export_model_mesh(
-            pl_module.model, self.resolution, self.coarse_resolution, pl_module.device, region
+            pl_module.model,
+            self.resolution,
+            self.coarse_resolution,
+            pl_module.device,
+            region,
+            on_block=lambda done, total: progress.report("mesh", done, total, "blocks"),
         )
         if mesh.is_empty:
             log.warning("the SDF has no zero crossing inside the bounding cube: no mesh written")
@@ -160,6 +170,7 @@ class MeshExport(L.Callback):
         world = mesh.transformed(scene.scene_to_world.numpy())
         self.world_path = write_mesh_atomic(world, self.output_dir / "mesh_world.ply")
         log.info("mesh: %d vertices, %d faces -> %s", len(mesh.vertices), len(mesh.faces), self.world_path)
+        progress.finish("mesh", f"{len(mesh.faces)} faces")
         if self.clean:
             cleaned, _, stats = clean_mesh(mesh, scene, self.min_component_faces)
             if cleaned.is_empty:

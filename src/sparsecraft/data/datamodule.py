@@ -14,6 +14,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
+from sparsecraft import progress
 from sparsecraft.data.rays import TrainRaySampler
 from sparsecraft.errors import ConfigError
 from sparsecraft.scene.scene import Scene
@@ -137,10 +138,26 @@ class SceneDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.train_scene is not None:
             return
+        self.load_splits()
+        self.ray_sampler = TrainRaySampler(
+            self.train_scene.images,
+            self.train_scene.intrinsics,
+            self.train_scene.scene_to_camera,
+            masks=self.train_scene.masks,
+            use_masks=self.use_masks,
+            mask_background=self.mask_background,
+        )
+        if self.cues_config is not None:
+            self.setup_cues()
+        self.setup_lpips()
+
+    def load_splits(self) -> None:
+        """Load the scene and set ``full_scene``, ``train_scene`` and ``test_scene`` (no cues, no rays)."""
         scene = self.load_scene()
-        train_ids = resolve_views(self.views, scene.num_views)
+        directions = scene.camera_centres_scene.numpy()
+        train_ids = resolve_views(self.views, scene.num_views, directions)
         if self.test_view_spec is None:
-            held_out = test_views(self.views, scene.num_views)
+            held_out = test_views(self.views, scene.num_views, directions)
         else:
             held_out = resolve_views(self.test_view_spec, scene.num_views)
         if self.max_test_views is not None and len(held_out) > self.max_test_views:
@@ -154,25 +171,17 @@ class SceneDataModule(L.LightningDataModule):
         else:
             self.test_scene = self.train_scene
         log.info("train %s", self.train_scene.summary())
+        log.info("train views %s", [int(v) for v in self.train_scene.view_ids])
         log.info("test views %s", [int(v) for v in self.test_scene.view_ids])
-        self.ray_sampler = TrainRaySampler(
-            self.train_scene.images,
-            self.train_scene.intrinsics,
-            self.train_scene.scene_to_camera,
-            masks=self.train_scene.masks,
-            use_masks=self.use_masks,
-            mask_background=self.mask_background,
-        )
-        if self.cues_config is not None:
-            self.setup_cues()
-        self.setup_lpips()
 
     def setup_cues(self) -> None:
         from sparsecraft.mvs.cues import extract_cues
         from sparsecraft.mvs.pairs import TaylorPairPool, queries_per_point_for
 
+        progress.begin("cues")
         self.cues = extract_cues(self.train_scene, None, self.cues_config)
         log.info("MVS cues: %d points", self.cues.points.shape[0])
+        progress.finish("cues", f"{len(self.cues)} points{' (cached)' if self.cues.from_cache else ''}")
         if self.cue_output_dir is not None:
             self.cues.save_ply(Path(self.cue_output_dir) / "cues_world.ply", self.train_scene)
         per_point = self.queries_per_point or queries_per_point_for(self.train_scene.num_views)

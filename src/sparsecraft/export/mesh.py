@@ -115,6 +115,7 @@ def marching_cubes_blocks(
     chunk: int = 262144,
     coarse: SdfLattice | None = None,
     keep_values: bool = False,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> tuple[Mesh, SdfLattice | None]:
     """Zero level set of ``sdf_fn`` on a resolution^3 lattice over the box [lower, upper].
 
@@ -122,14 +123,15 @@ def marching_cubes_blocks(
     neighbouring blocks produce the same boundary vertices, which are merged afterwards. Blocks without a
     sign change are skipped; with a ``coarse`` lattice, blocks it shows to be far from the surface
     (2 coarse cell diagonals) are not even evaluated. sdf_fn maps (P, 3) to (P,). Returns the Mesh, with
-    outward faces, and with ``keep_values`` the whole lattice of SDF values (else None).
+    outward faces, and with ``keep_values`` the whole lattice of SDF values (else None). ``on_block``
+    is called with (blocks evaluated, blocks to evaluate) after each block.
     """
     axes = _grid_axes(lower, upper, resolution)
     spacing = (upper - lower) / (resolution - 1)
     starts = list(range(0, resolution - 1, block_size - 1))
     values_all = np.empty((resolution,) * 3, np.float32) if keep_values else None
     margin = 2.0 * float(np.linalg.norm(coarse.spacing)) if coarse is not None else 0.0
-    vertices, faces, offset = [], [], 0
+    blocks = []
     for i in starts:
         for j in starts:
             for k in starts:
@@ -142,16 +144,21 @@ def marching_cubes_blocks(
                 box_upper = np.array([xs[-1], ys[-1], zs[-1]])
                 if coarse is not None and not coarse.may_hold_surface(box_lower, box_upper, margin):
                     continue
-                values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk)
-                if values_all is not None:
-                    values_all[i : i + len(xs), j : j + len(ys), k : k + len(zs)] = values
-                if values.min() > 0 or values.max() < 0:
-                    continue
-                # Marching cubes on -sdf so that faces wind outward for an inside-negative SDF.
-                verts, tris, _, _ = marching_cubes(-values, level=0.0, spacing=tuple(spacing))
-                vertices.append(verts + box_lower)
-                faces.append(tris + offset)
-                offset += verts.shape[0]
+                blocks.append(((i, j, k), (xs, ys, zs), box_lower))
+    vertices, faces, offset = [], [], 0
+    for done, ((i, j, k), (xs, ys, zs), box_lower) in enumerate(blocks, start=1):
+        values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk)
+        if values_all is not None:
+            values_all[i : i + len(xs), j : j + len(ys), k : k + len(zs)] = values
+        if on_block is not None:
+            on_block(done, len(blocks))
+        if values.min() > 0 or values.max() < 0:
+            continue
+        # Marching cubes on -sdf so that faces wind outward for an inside-negative SDF.
+        verts, tris, _, _ = marching_cubes(-values, level=0.0, spacing=tuple(spacing))
+        vertices.append(verts + box_lower)
+        faces.append(tris + offset)
+        offset += verts.shape[0]
     lattice = SdfLattice(values_all, np.asarray(lower, float), spacing) if keep_values else None
     if not vertices:
         return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)), lattice
@@ -186,11 +193,13 @@ def extract_mesh(
     coarse_resolution: int | None = None,
     block_size: int = 64,
     device: torch.device | str = "cpu",
+    on_block: Callable[[int, int], None] | None = None,
 ) -> Mesh:
     """Two passes (method.md s8.1): the whole cube [-R, R]^3 at ``coarse_resolution`` (default
     min(resolution, 128)), then the first mesh's bounding box grown by 10% per side (clamped to the
     cube) at ``resolution``, evaluated only in the blocks that the coarse lattice puts near the
-    surface. Returns the scene-frame mesh (possibly empty)."""
+    surface. Returns the scene-frame mesh (possibly empty). ``on_block``: the fine pass's progress
+    (see ``marching_cubes_blocks``)."""
     cube_lower, cube_upper = np.full(3, -radius), np.full(3, radius)
     coarse_resolution = coarse_resolution or min(resolution, DEFAULT_COARSE_RESOLUTION)
     first, lattice = marching_cubes_blocks(
@@ -202,7 +211,9 @@ def extract_mesh(
     margin = 0.1 * (upper - lower)
     lower = np.maximum(lower - margin, cube_lower)
     upper = np.minimum(upper + margin, cube_upper)
-    mesh, _ = marching_cubes_blocks(sdf_fn, lower, upper, resolution, block_size, device, coarse=lattice)
+    mesh, _ = marching_cubes_blocks(
+        sdf_fn, lower, upper, resolution, block_size, device, coarse=lattice, on_block=on_block
+    )
     return mesh
 
 

@@ -40,6 +40,7 @@ from sparsecraft.mvs.planesweep import (
     window_offsets,
     window_std,
 )
+from sparsecraft.progress import report
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 from sparsecraft.threads import cpu_threads
 
@@ -482,28 +483,25 @@ def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
     started = time.perf_counter()
     views = range(gray.shape[0])
     pyramid = image_pyramid(gray, intrinsics, cfg.coarse_max_size)
-    results = [
-        patchmatch_view(
-            pyramid,
-            scene_to_camera,
-            ref,
-            sources[ref],
-            None if masks is None else masks[ref],
-            cfg,
-            generator,
-            chunk,
-        )  # fmt: skip
-        for ref in views
-    ]
+    geometric = cfg.geometric_iterations > 0 and len(views) > 1
+    passes = len(views) * (2 if geometric else 1)
+    results = []
+    for ref in views:
+        mask = None if masks is None else masks[ref]
+        results.append(
+            patchmatch_view(pyramid, scene_to_camera, ref, sources[ref], mask, cfg, generator, chunk)
+        )
+        report("cues", len(results), passes, "view passes", "PatchMatch, photometric")
     depth, valid = _depth_maps(results, cfg)
     photometric_seconds = time.perf_counter() - started
-    if cfg.geometric_iterations > 0 and len(views) > 1:
+    if geometric:
         done = cfg.iterations + cfg.fine_iterations * (len(pyramid) - 1)
         for ref in views:
             planes, level = results[ref]
             level.geometry = _source_depths(depth, intrinsics, scene_to_camera, ref, sources[ref])
             planes.score = torch.full_like(planes.score, -1.0)  # re-scored with the geometric term
             patchmatch_level(level, planes, cfg.geometric_iterations, done, cfg, generator, chunk)
+            report("cues", len(views) + ref + 1, passes, "view passes", "PatchMatch, geometric")
         depth, valid = _depth_maps(results, cfg)
     normals = torch.stack(
         [planes.normal @ camera_to_scene[ref, :3, :3].float().T for ref, (planes, _) in enumerate(results)]

@@ -113,6 +113,21 @@ def rays_from_pixels(
     return origins, directions
 
 
+def intrinsics_from_fov(vertical_fov: float, aspect: float, height: int) -> tuple[torch.Tensor, int]:
+    """(3, 3) pinhole matrix and image width of a centred square-pixel camera with the vertical field of
+    view ``vertical_fov`` (radians) and ``aspect`` = width / height, rendered ``height`` pixels tall."""
+    if not 0.0 < vertical_fov < np.pi or aspect <= 0.0 or height < 1:
+        raise CameraError(f"no pinhole camera with fov {vertical_fov}, aspect {aspect}, height {height}")
+    width = max(1, round(height * aspect))
+    focal = 0.5 * height / np.tan(0.5 * vertical_fov)
+    return intrinsics_matrix(focal, focal, 0.5 * width, 0.5 * height), width
+
+
+def vertical_fov(intrinsics: torch.Tensor, height: int) -> float:
+    """The vertical field of view (radians) of a (3, 3) pinhole matrix for images ``height`` tall."""
+    return float(2.0 * np.arctan(0.5 * height / float(intrinsics[1, 1])))
+
+
 def image_rays(intrinsics: torch.Tensor, world_to_camera: torch.Tensor, height: int, width: int):
     """All rays of one image.
 

@@ -12,6 +12,7 @@ scene_to_world is scale_mat_0 (all scale_mat_i must agree: they do in DTU, and a
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,24 @@ from sparsecraft.scene.io import list_images, read_image, read_mask, stack_image
 from sparsecraft.scene.scene import Scene
 
 SCALE_MAT_RELATIVE_TOLERANCE = 1e-6
+
+
+def scan_number(scan: object, root: str | os.PathLike | None) -> int | None:
+    """The DTU scan of a data config: ``scan`` (24, "24" or "scan24"), else the last ``scan<N>`` in the
+    scene folder's own name (``/data/dtu/scan24``, ``dtu_scan24``), else in its whole path; None if none."""
+    if isinstance(scan, int) and not isinstance(scan, bool):
+        return scan
+    if isinstance(scan, str):
+        match = re.fullmatch(r"(?:scan)?(\d+)", scan.strip())
+        if match:
+            return int(match.group(1))
+    if root is None:
+        return None
+    for text in (Path(root).name, str(root)):
+        found = re.findall(r"scan(\d+)", text)
+        if found:
+            return int(found[-1])
+    return None
 
 
 def _find_cameras_file(root: Path, cameras_file: str) -> Path:

@@ -482,7 +482,7 @@ def load_mvsnet(
 
 
 # --------------------------------------------------------------------------------------------- writing
-def sphere_depth_range(scene: Scene, radius: float = 1.0) -> torch.Tensor:
+def camera_sphere_depths(scene: Scene, radius: float = 1.0) -> torch.Tensor:
     """(N, 2) float64 (near, far) z-depths in world units of the scene-frame sphere of ``radius`` about
     the origin: z_c -/+ radius, z_c being the origin's depth in each camera (the exact range of z over the
     sphere). A camera inside or near the sphere gets near = 1e-3 far so that DEPTH_MIN stays positive.
@@ -509,7 +509,7 @@ def write_mvsnet(
     """Write ``scene`` in the MVSNet layout: view i (in scene order) becomes id ``{i:08d}``.
 
     Cameras are the world frame's (world_to_camera, intrinsics); the depth line holds all four values,
-    the range being ``sphere_depth_range(scene, radius)`` with ``depth_num`` planes. Images go to
+    the range being ``camera_sphere_depths(scene, radius)`` with ``depth_num`` planes. Images go to
     ``root/images_dir/<id>.<image_ext>`` (jpg or png), masks (when present) to ``root/masks_dir/<id>.png``.
     No pair.txt is written. Raises CameraError for a non-rigid world_to_camera (the format cannot hold
     it). Returns ``root``.
@@ -520,7 +520,7 @@ def write_mvsnet(
         raise SceneError(f"image_ext must be one of {', '.join(WRITE_IMAGE_SUFFIXES)}, got {image_ext!r}")
     if depth_num < 2:
         raise SceneError(f"depth_num must be at least 2, got {depth_num}")
-    depth_range = sphere_depth_range(scene, radius).numpy()
+    depth_range = camera_sphere_depths(scene, radius).numpy()
     world_to_camera = scene.world_to_camera.to(torch.float64).numpy()
     intrinsics = scene.intrinsics.to(torch.float64).numpy()
     for index in range(scene.num_views):

@@ -4,6 +4,8 @@ A spec is one of:
 - a named split (a key of ``NAMED_SPLITS``), e.g. ``"dtu_recon_set0"`` -> [23, 24, 33];
 - a list / tuple of ints, or a string of comma-separated ints (``"23,24,33"``; ``"5"`` is the view [5]);
 - an int N: N views spread evenly over the available ones (``round(linspace(0, n - 1, N))``);
+- ``"coverage:N"``: N views chosen from the camera positions for coverage that stereo can still match
+  (``coverage_views``): for photos in any order, e.g. a ``prepare``d capture;
 - ``None`` or ``"all"``: every view.
 
 Few-shot DTU protocols (see /work/shared/data/README.md): reconstruction sets follow SparseNeuS
@@ -71,10 +73,54 @@ def evenly_spread(count: int, num_views: int) -> list[int]:
     return [int(i) for i in np.round(np.linspace(0, num_views - 1, count)).astype(np.int64)]
 
 
-def resolve_views(spec: ViewSpec, num_views_available: int) -> list[int]:
-    """Turn a view spec (see the module docstring) into validated indices, in the spec's order."""
+COVERAGE_PREFIX = "coverage:"
+COVERAGE_MAX_ANGLE_DEG = 25.0
+
+
+def coverage_views(
+    directions: np.ndarray, count: int, max_angle_deg: float = COVERAGE_MAX_ANGLE_DEG
+) -> list[int]:
+    """``count`` views that spread over the object while each stays within ``max_angle_deg`` of a chosen
+    one (so that stereo can match it). directions: (N, 3) camera centres seen from the object's centre.
+
+    Starts from the most central camera (least total angle to the others), then adds the camera farthest
+    (in angle) from the chosen ones among those within ``max_angle_deg`` of one of them; when none is,
+    the nearest one. Returns positions, the central camera first."""
+    directions = np.asarray(directions, dtype=np.float64)
+    if count <= 0 or count > len(directions):
+        raise ViewSelectionError(
+            f"view selection {COVERAGE_PREFIX}{count}: cannot pick {count} views out of {len(directions)}"
+        )
+    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True).clip(1e-12)
+    angles = np.degrees(np.arccos(np.clip(unit @ unit.T, -1.0, 1.0)))
+    chosen = [int(np.argmin(angles.sum(axis=1)))]
+    while len(chosen) < count:
+        nearest = angles[:, chosen].min(axis=1)
+        nearest[chosen] = np.nan
+        eligible = nearest <= max_angle_deg
+        if eligible.any():
+            chosen.append(int(np.nanargmax(np.where(eligible, nearest, np.nan))))
+        else:
+            chosen.append(int(np.nanargmin(nearest)))
+    return chosen
+
+
+def resolve_views(
+    spec: ViewSpec, num_views_available: int, camera_directions: np.ndarray | None = None
+) -> list[int]:
+    """Turn a view spec (see the module docstring) into validated indices, in the spec's order.
+    camera_directions: (N, 3) camera centres from the object's centre, needed by ``coverage:N``."""
     if num_views_available <= 0:
         raise ViewSelectionError(f"view selection {spec!r}: the scene has no views")
+    if isinstance(spec, str) and spec.strip().startswith(COVERAGE_PREFIX):
+        count_text = spec.strip()[len(COVERAGE_PREFIX) :]
+        if not count_text.isdigit():
+            raise ViewSelectionError(
+                f"view selection {spec!r}: expected {COVERAGE_PREFIX}N with N an integer"
+            )
+        if camera_directions is None:
+            raise ViewSelectionError(f"view selection {spec!r}: needs the scene's cameras")
+        return coverage_views(camera_directions, int(count_text))
     if spec is None or (isinstance(spec, str) and spec.strip().lower() == "all"):
         return list(range(num_views_available))
     if isinstance(spec, bool):
@@ -95,14 +141,16 @@ def resolve_views(spec: ViewSpec, num_views_available: int) -> list[int]:
     return _check_range(views, num_views_available, str(list(spec)))
 
 
-def test_views(spec: ViewSpec, num_views_available: int) -> list[int]:
+def test_views(
+    spec: ViewSpec, num_views_available: int, camera_directions: np.ndarray | None = None
+) -> list[int]:
     """Held-out views for a training spec, ascending.
 
     For the DTU novel-view-synthesis splits (``dtu_nvs_*``): every view except the nine protocol training
     views and the excluded views 3-7, 16-21, 36-39 (25 views of DTU's 49), whichever of 3/6/9 is trained.
     For any other spec: every view not selected for training (possibly empty).
     """
-    train = resolve_views(spec, num_views_available)
+    train = resolve_views(spec, num_views_available, camera_directions)
     if isinstance(spec, str) and spec.strip().startswith("dtu_nvs_"):
         held_out = set(DTU_NVS_TRAIN_ORDER) | set(DTU_NVS_EXCLUDED)
     else:

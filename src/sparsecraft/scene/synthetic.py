@@ -708,7 +708,7 @@ def world_extrinsics(scene_to_camera: torch.Tensor, scene_to_world: torch.Tensor
 
 
 # ------------------------------------------------------------------------------------------------ GT mesh
-def extract_mesh(model: SyntheticModel, resolution: int = 192) -> tuple[torch.Tensor, torch.Tensor]:
+def exact_sdf_mesh(model: SyntheticModel, resolution: int = 192) -> tuple[torch.Tensor, torch.Tensor]:
     """Marching cubes of the exact SDF with about ``resolution`` cells along the longest side of the bounds.
 
     The exact SDF is evaluated only in a band around the surface; elsewhere the trilinearly upsampled
@@ -747,11 +747,11 @@ def ground_truth_mesh(
     if cache_dir is not None:
         path = Path(cache_dir) / f"synthetic-{name}-mesh{resolution}-{_digest({'v': CODE_VERSION})}.npz"
     if key not in _MESHES and path is not None:
-        arrays = _load_npz(path, {"vertices", "faces"})
+        arrays = _load_cache_npz(path, {"vertices", "faces"})
         if arrays is not None:
             _MESHES[key] = (torch.from_numpy(arrays["vertices"]), torch.from_numpy(arrays["faces"]))
     if key not in _MESHES:
-        _MESHES[key] = extract_mesh(synthetic_model(name), resolution)
+        _MESHES[key] = exact_sdf_mesh(synthetic_model(name), resolution)
     vertices, faces = _MESHES[key]
     if path is not None and not path.is_file():
         _save_npz(path, {"vertices": vertices.numpy(), "faces": faces.numpy()})
@@ -770,7 +770,7 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def _load_npz(path: Path, required: set[str]) -> dict[str, np.ndarray] | None:
+def _load_cache_npz(path: Path, required: set[str]) -> dict[str, np.ndarray] | None:
     """The arrays of a cache file, or None when it is missing or unreadable (it is then rebuilt)."""
     if not path.is_file():
         return None
@@ -827,7 +827,7 @@ def make_synthetic_scene(
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"synthetic-{name}-{len(view_ids)}v-{width}x{height}-{_digest(key)}.npz"
-        arrays = _load_npz(path, required)
+        arrays = _load_cache_npz(path, required)
         if arrays is not None and str(arrays["key"]) != json.dumps(key, sort_keys=True):
             arrays = None
     if arrays is None:
