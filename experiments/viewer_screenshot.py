@@ -2,10 +2,10 @@
 
     python experiments/viewer_screenshot.py RUN_DIR [--out docs/images/viewer.png]
 
-Serves the run with the project's viewer, opens it in headless Chromium (Debian's ``chromium``, driven
-by Playwright: ``pip install playwright``; no browser download, the system one is used), presses
-"Render this view" and saves a screenshot once the render is in the panel. Exits 2 with one line when
-the browser or Playwright is missing.
+Serves the run with the project's viewer, opens it in headless Chromium (Debian's ``chromium``,
+driven by Playwright: ``pip install playwright``; no browser download, the system one is used), hides
+the cue cloud, presses "Render this view" and saves a screenshot once the render is in the panel.
+Exits 2 with one line when the browser or Playwright is missing.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ def main() -> int:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(viewer.url)
             page.wait_for_selector("canvas", timeout=60_000)
+            page.get_by_text("Cue cloud").click()  # hidden, so that the mesh shows
             page.get_by_text("Render this view").click()
             deadline = time.time() + 120
             while viewer.renders == 0 and time.time() < deadline:

@@ -116,7 +116,7 @@ def test_the_viewer_serves_a_finished_run(finished_tiny_run):
         cues = read_ply(finished_tiny_run / "mvs" / "cues_world.ply")
         assert len(viewer.cloud.points) == len(cues.points)
         mesh = trimesh.load(run_mesh_path(finished_tiny_run), process=False)
-        assert run_mesh_path(finished_tiny_run).name == "mesh_scene_clean.ply"
+        assert run_mesh_path(finished_tiny_run).name == "mesh_scene.ply"
         assert viewer.mesh_faces == len(mesh.faces) > 100
         steps, losses = viewer.loss_plot.data
         assert steps[-1] >= 50 and np.isfinite(losses).all()

@@ -32,6 +32,8 @@ RenderFn = Callable[[torch.Tensor, torch.Tensor, int, int], torch.Tensor]
 FRUSTUM_IMAGE_WIDTH = 160
 TRAIN_COLOUR = (230, 80, 40)
 TEST_COLOUR = (60, 120, 230)
+HOME_DISTANCE_FACTOR = 1.3
+HOME_AZIMUTH_DEG = 70.0
 
 
 def to_uint8(image: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -65,6 +67,19 @@ def scene_up_direction(scene_to_camera: torch.Tensor) -> np.ndarray:
     return (up / up.norm().clamp_min(1e-12)).numpy()
 
 
+def home_position(centres: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Where a browser starts: (3,) beside the cameras (N, 3), HOME_AZIMUTH_DEG around ``up`` from their
+    mean direction and HOME_DISTANCE_FACTOR as far, so that the object is not behind their images."""
+    mean = centres.mean(axis=0)
+    distance = np.linalg.norm(centres, axis=1).mean()
+    forward = mean / max(np.linalg.norm(mean), 1e-12)
+    side = np.cross(up, forward)
+    side /= max(np.linalg.norm(side), 1e-12)
+    angle = np.radians(HOME_AZIMUTH_DEG)
+    direction = np.cos(angle) * forward + np.sin(angle) * side
+    return HOME_DISTANCE_FACTOR * distance * direction / np.linalg.norm(direction)
+
+
 class RunViewer:
     """A viser server showing one run.
 
@@ -95,7 +110,7 @@ class RunViewer:
         self.mesh = None
         self.mesh_faces = 0
         self.renders = 0
-        self.home_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.home_position: np.ndarray | None = None
         self.server.gui.configure_theme(titlebar_content=None, control_width="medium")
         self.status = self.server.gui.add_markdown(f"**{title}**")
         self.loss_plot = None
@@ -109,7 +124,21 @@ class RunViewer:
             self.render_image = self.server.gui.add_image(
                 np.zeros((render_height, render_height * 4 // 3, 3), np.uint8), label="Render"
             )
+        self.layer_toggles = {
+            layer: self.server.gui.add_checkbox(label, initial_value=True)
+            for layer, label in (("cameras", "Cameras"), ("cues", "Cue cloud"), ("mesh", "Mesh"))
+        }
+        for layer, toggle in self.layer_toggles.items():
+            toggle.on_update(lambda _event, layer=layer: self._show_layer(layer))
         self.server.on_client_connect(self._place_new_client)
+
+    def _layer_handles(self, layer: str) -> list:
+        handles = {"cameras": list(self.frusta.values()), "cues": [self.cloud], "mesh": [self.mesh]}[layer]
+        return [handle for handle in handles if handle is not None]
+
+    def _show_layer(self, layer: str) -> None:
+        for handle in self._layer_handles(layer):
+            handle.visible = self.layer_toggles[layer].value
 
     @property
     def port(self) -> int:
@@ -145,7 +174,7 @@ class RunViewer:
                 position=position,
             )
         if role == "train":
-            self.home_pose = camera_pose(poses[0])
+            self.home_position = home_position(scene.camera_centres_scene.numpy(), scene_up_direction(poses))
             self.server.scene.set_up_direction(tuple(scene_up_direction(poses)))
 
     def show_cloud(self, points: np.ndarray, colours: np.ndarray) -> None:
@@ -222,11 +251,10 @@ class RunViewer:
         return image
 
     def _place_new_client(self, client) -> None:
-        """Start each browser at the first training camera, looking at the scene's centre."""
-        if self.home_pose is None:
+        """Start each browser behind the training cameras, looking at the scene's centre."""
+        if self.home_position is None:
             return
-        wxyz, position = self.home_pose
-        client.camera.position = tuple(position)
+        client.camera.position = tuple(self.home_position)
         client.camera.look_at = (0.0, 0.0, 0.0)
 
 
@@ -268,8 +296,8 @@ def model_renderer(model, cos_anneal_ratio: Callable[[], float], device) -> Rend
 
 
 def run_mesh_path(run_dir: Path) -> Path | None:
-    """The run's scene-frame mesh: the cleaned one when written, else the raw one, else None."""
-    for name in ("mesh_scene_clean.ply", "mesh_scene.ply"):
+    """The run's scene-frame mesh (the exported one, whole), else its cleaned part, else None."""
+    for name in ("mesh_scene.ply", "mesh_scene_clean.ply"):
         if (run_dir / "mesh" / name).is_file():
             return run_dir / "mesh" / name
     return None
