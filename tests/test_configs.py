@@ -1,4 +1,5 @@
-"""Every experiment composes, and the config groups instantiate the classes they name."""
+"""Every experiment composes and resolves, and the overlay groups and value checks behave; the configs are
+instantiated and fitted in tests/test_experiments_in_process.py."""
 
 import re
 from pathlib import Path

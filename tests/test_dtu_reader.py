@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tests.shared_data import DTU_SCAN24
 
 from sparsecraft.errors import CameraError, SceneError
 from sparsecraft.scene import splits
 from sparsecraft.scene.dtu import load_dtu
 from sparsecraft.scene.visual_hull import carve_visual_hull, mask_iou, render_hull_masks
 
-DTU_SCAN24 = Path("/work/shared/data/dtu_scan24")
 pytestmark = pytest.mark.skipif(not DTU_SCAN24.is_dir(), reason="DTU scan 24 is not available")
 
 

@@ -31,6 +31,7 @@ def error_line(result: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_non_finite_losses_are_skipped_then_stop_the_run_naming_the_step_and_term(tmp_path):
     run_dir = tmp_path / "run"
     overrides = (
@@ -52,6 +53,7 @@ def test_non_finite_losses_are_skipped_then_stop_the_run_naming_the_step_and_ter
     assert not (run_dir / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_a_diverged_network_ends_with_one_line_and_writes_only_finite_checkpoints(tmp_path):
     run_dir = tmp_path / "run"
     # lr=1e6 drives the weights to ~1e6: training losses may stay finite, the renders overflow.
@@ -63,6 +65,7 @@ def test_a_diverged_network_ends_with_one_line_and_writes_only_finite_checkpoint
     assert not (run_dir / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_a_truncated_checkpoint_names_the_file_and_resume_false(tmp_path):
     run_dir = tmp_path / "run"
     overrides = ("trainer.max_steps=10", "callbacks.checkpoint.every_n_train_steps=5", "test=false")
@@ -119,6 +122,7 @@ def test_check_checkpoint_names_damaged_and_non_finite_files(tmp_path):
         check_checkpoint(path)
 
 
+@pytest.mark.slow
 def test_sigterm_during_training_writes_the_checkpoint_and_exits_143(tmp_path):
     import signal
     import time

@@ -8,22 +8,24 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from tests.shared_data import DTU_SCAN24, SCORE_MESH, SPOT_DTU
 
 from sparsecraft.eval.cue_quality import mask_hull_metrics
 from sparsecraft.mvs import PatchMatchConfig, extract_cues
 from sparsecraft.scene.splits import NAMED_SPLITS
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-DTU_ROOT = SHARED / "data" / "dtu_scan24"
-SPOT_ROOT = SHARED / "data" / "spot_dtu"
-SCORE_MESH = SHARED / "tools" / "score_mesh.py"
+DTU_ROOT = DTU_SCAN24
+SPOT_ROOT = SPOT_DTU
+
+# Stereo on the real scans at 400x300: 20-40 s a view set on 2 cores, so the whole module is in the slow
+# tier (the fast tier's stereo tests run on the built-in scene: test_mvs_patchmatch.py).
+pytestmark = pytest.mark.slow
 
 
 def slow(split: str):
-    """The 6- and 9-view sets take minutes: in the slow tier."""
+    """The 6- and 9-view sets take minutes (kept as their own marks for -m selections)."""
     return pytest.param(split, marks=pytest.mark.slow) if split in ("dtu_nvs_6", "dtu_nvs_9") else split
 
 

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from tests.shared_data import DTU_SCAN24
 
 from analytic_scenes import arc_eyes, render_analytic_scene
 from sparsecraft.errors import ConfigError, MVSError
@@ -327,23 +327,25 @@ def test_colmap_sparse_on_the_synthetic_scene(primitives_scene):
 
 
 # ------------------------------------------------------------------------------------ command lines
-@pytest.mark.skipif(not Path("/work/shared/data/dtu_scan24").is_dir(), reason="DTU scan24 not present")
+@pytest.mark.skipif(
+    not DTU_SCAN24.is_dir(), reason="DTU scan24 not present (../shared/data beside the repository)"
+)
 def test_mvs_command_writes_a_world_frame_ply(tmp_path):
     from sparsecraft.mvs.__main__ import main
     from sparsecraft.scene.dtu import load_dtu
 
-    scene = load_dtu("/work/shared/data/dtu_scan24")
+    scene = load_dtu(DTU_SCAN24)
     g = torch.Generator().manual_seed(4)
     points = F.normalize(torch.randn(300, 3, generator=g, dtype=torch.float64), dim=-1) * 0.5
     source = write_ply(tmp_path / "in.ply", scene.to_world(points), torch.zeros(300, 3), torch.rand(300, 3))
-    status = main(["data=dtu:/work/shared/data/dtu_scan24", "views=dtu_recon_set0", "mvs=file",
+    status = main([f"data=dtu:{DTU_SCAN24}", "views=dtu_recon_set0", "mvs=file",
                    f"mvs.path={source}", "mvs.min_points=10", f"out={tmp_path / 'out'}"])  # fmt: skip
     assert status == 0
     written = read_ply(tmp_path / "out" / "file_3v.ply")
     assert np.allclose(written.points, scene.to_world(points).numpy(), atol=1e-2)  # world units (mm)
     summary = json.loads((tmp_path / "out" / "file_3v.json").read_text())
     assert summary["view_ids"] == [23, 24, 33] and summary["num_points"] == 300
-    assert main(["data=dtu:/work/shared/data/dtu_scan24", "colour=1"]) == 2
+    assert main([f"data=dtu:{DTU_SCAN24}", "colour=1"]) == 2
 
 
 def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_path):

@@ -1,6 +1,5 @@
 # The paper's pipeline: COLMAP PatchMatch stereo and fusion through pycolmap (needs a CUDA build).
 _target_: sparsecraft.mvs.colmap_backends.ColmapDenseConfig
-backend: colmap_dense
 min_points: 1000
 cache_dir: ${paths.cache_dir}/mvs
 radius: ${model.radius}

@@ -1,6 +1,5 @@
 # pycolmap known-pose triangulation of SIFT matches; normals by PCA. Few points: a fallback.
 _target_: sparsecraft.mvs.colmap_backends.ColmapSparseConfig
-backend: colmap_sparse
 min_points: 50
 cache_dir: ${paths.cache_dir}/mvs
 radius: ${model.radius}

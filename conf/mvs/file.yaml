@@ -1,7 +1,6 @@
 # A user point cloud (PLY in the data's world frame: COLMAP fused.ply, CasMVSNet output, ...).
 # python -m sparsecraft.run ... mvs=file mvs.path=/data/scan24/fused.ply
 _target_: sparsecraft.mvs.file_backend.FileConfig
-backend: file
 path: ???
 min_points: 100
 cache_dir: ${paths.cache_dir}/mvs

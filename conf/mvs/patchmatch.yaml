@@ -3,7 +3,6 @@
 # dataclass defaults (measured on DTU scan 24, spot_dtu and the built-in scene, all view sets:
 # experiments/results/mvs.md).
 _target_: sparsecraft.mvs.patchmatch.PatchMatchConfig
-backend: patchmatch
 min_points: 1000
 cache_dir: ${paths.cache_dir}/mvs
 radius: ${model.radius}

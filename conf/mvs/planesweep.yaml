@@ -2,7 +2,6 @@
 # Every field of sparsecraft.mvs.planesweep.PlaneSweepConfig can be set here; the rest keep the
 # dataclass defaults (tuned on the synthetic scenes and DTU scan 24).
 _target_: sparsecraft.mvs.planesweep.PlaneSweepConfig
-backend: planesweep
 min_points: 1000
 cache_dir: ${paths.cache_dir}/mvs
 radius: ${model.radius}

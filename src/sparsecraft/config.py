@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from omegaconf import OmegaConf
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig, ListConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "conf"
 MAX_RUN_ID_LENGTH = 120
@@ -67,7 +71,7 @@ def user_value_overrides(task_overrides: list[str], group_names: set[str]) -> li
     return values
 
 
-def merge_overlay(cfg, group: str, choice: str | None, user_overrides: list[str]):
+def merge_overlay(cfg: DictConfig, group: str, choice: str | None, user_overrides: list[str]) -> DictConfig:
     """Merge ``conf/<group>/<choice>.yaml`` on top of the composed config, then the user's own
     command-line values once more, so that they win over the overlay.
 
@@ -83,7 +87,7 @@ def merge_overlay(cfg, group: str, choice: str | None, user_overrides: list[str]
     return merge_values(cfg, overlay, OmegaConf.from_dotlist(user_overrides))
 
 
-def _drop_sections_disabled_in(cfg, overlay, prefix: str = "") -> None:
+def _drop_sections_disabled_in(cfg: DictConfig, overlay: DictConfig, prefix: str = "") -> None:
     """Remove from ``overlay`` the sections that ``cfg`` sets to null (an experiment without a
     background field): an overlay sizes what the experiment has, it does not switch parts back on."""
     for key in list(overlay.keys()):
@@ -97,7 +101,7 @@ def _drop_sections_disabled_in(cfg, overlay, prefix: str = "") -> None:
             _drop_sections_disabled_in(cfg, overlay[key], f"{path}.")
 
 
-def merge_values(cfg, *others):
+def merge_values(cfg: DictConfig, *others: Any) -> DictConfig:
     """OmegaConf.merge that may add keys to a struct config and keeps it struct."""
     struct = OmegaConf.is_struct(cfg)
     OmegaConf.set_struct(cfg, False)
@@ -106,7 +110,9 @@ def merge_values(cfg, *others):
     return merged
 
 
-def scale_schedule(cfg, experiment_max_steps: int, experiment_levels: dict[str, int | None]):
+def scale_schedule(
+    cfg: DictConfig, experiment_max_steps: int, experiment_levels: dict[str, int | None]
+) -> DictConfig:
     """Rescale every step-valued schedule setting from the experiment's ``experiment_max_steps`` to
     ``cfg.trainer.max_steps`` (and per-level steps from the experiment's level counts to cfg's).
     Interpolated values (``${trainer.max_steps}``) follow by themselves and are left alone."""
@@ -141,7 +147,12 @@ def plain_group_choices(task_overrides: list[str], groups: set[str]) -> list[str
     return [o for o in task_overrides if o.partition("=")[0].lstrip("+") in groups - set(OVERLAY_GROUPS)]
 
 
-def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experiment: Callable):
+def apply_overlays(
+    cfg: DictConfig,
+    choices: dict,
+    task_overrides: list[str],
+    compose_experiment: Callable[[list[str]], DictConfig],
+) -> DictConfig:
     """The debug, protocol and preset overlays, in that order, on top of the composed experiment, then
     the user's own values.
 
@@ -168,7 +179,7 @@ def apply_overlays(cfg, choices: dict, task_overrides: list[str], compose_experi
 MISSING = object()
 
 
-def _leaves(node, prefix: str = ""):
+def _leaves(node: DictConfig | ListConfig, prefix: str = "") -> Iterator[tuple[str, Any]]:
     """(dotted key, value) of every leaf of a config (``MISSING`` for ``???``), interpolations and
     Hydra's own section left out."""
     items = node.items_ex(resolve=False) if OmegaConf.is_dict(node) else enumerate(node)
@@ -191,7 +202,7 @@ def _leaves(node, prefix: str = ""):
 SEVERAL_KINDS = frozenset({"data.views", "data.test_view_spec"})
 
 
-def check_values(cfg, reference) -> None:
+def check_values(cfg: DictConfig, reference: DictConfig) -> None:
     """Raise ConfigError naming the key when a value is missing (``???``) or of another kind than the
     same key of ``reference`` (the config the same group choices give without the command line's
     values): anything but a number where a number is expected, anything but a bool where a bool is.

@@ -6,6 +6,7 @@ It only composes: the maths is in ``fields/`` and ``render/``. No Lightning here
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -70,7 +71,7 @@ class SparseCraftModel(nn.Module):
         self.sdf_field.fd_eps = fd_eps
 
     # ------------------------------------------------------------ callables
-    def geometry(self, points: torch.Tensor):
+    def geometry(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points: (P, 3) -> sdf (P,), gradient (P, 3), feature (P, F)."""
         return self.sdf_field.sdf_gradient_feature(points)
 
@@ -137,7 +138,7 @@ class SparseCraftModel(nn.Module):
         *,
         cos_anneal_ratio: float,
         background_color: torch.Tensor,
-        between_chunks=None,
+        between_chunks: Callable[[], None] | None = None,
     ) -> dict:
         """Evaluation render of rays (..., 3) in chunks; returns rgb (..., 3), depth (...), normal (..., 3),
         opacity (...). ``between_chunks``: called before each chunk (may raise to stop)."""

@@ -24,6 +24,7 @@ import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 import yaml
@@ -66,7 +67,7 @@ def collect(folders: list[Path]) -> list[tuple[str, dict]]:
     return rows
 
 
-def format_value(value) -> str:
+def format_value(value: object) -> str:
     if isinstance(value, float):
         return f"{value:.4f}"
     return "" if value is None else str(value)
@@ -95,7 +96,7 @@ NOT_AVAILABLE = "n/a"
 CHAMFER_UNITS = {"dtu/overall": "mm", "mesh/overall": "fraction of radius"}
 
 
-def _published():
+def _published() -> ModuleType:
     """``sparsecraft.eval.published``, imported on first use: ``sparsecraft.eval`` imports torch, which the
     per-run CSV report does not need."""
     from sparsecraft.eval import published
@@ -165,7 +166,7 @@ def read_yaml_mapping(path: Path) -> dict:
     return loaded if isinstance(loaded, dict) else {}
 
 
-def nvs_view_count(views, name) -> int | None:
+def nvs_view_count(views: object, name: object) -> int | None:
     """3 / 6 / 9 for a run of the DTU novel-view protocol (``data.views=dtu_nvs_N``), else None.
 
     A named split decides; only an unnamed selection (an int, a list) falls back on the experiment name
@@ -622,7 +623,7 @@ def build_table(table: str, folders: list[Path]) -> PaperTable:
     return ablation_table(table, found)
 
 
-def format_cell(value, digits: int) -> str:
+def format_cell(value: object, digits: int) -> str:
     """A cell as markdown text: floats at ``digits`` decimals, ``Best`` with its method(s), None as —."""
     if value is None:
         return EMPTY_CELL
@@ -645,7 +646,7 @@ def table_markdown(table: PaperTable) -> str:
     return "\n".join(lines) + "\n"
 
 
-def json_cell(value):
+def json_cell(value: object) -> object:
     """A cell as JSON: numbers at full precision, ``Best`` as {value, methods}."""
     if isinstance(value, Best):
         return {"value": value.value, "methods": list(value.methods)}

@@ -12,6 +12,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import hydra
 import torch
@@ -22,6 +23,14 @@ from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, Sparse
 from sparsecraft.progress import STAGES, RunProgress
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.threads import cpu_threads
+
+if TYPE_CHECKING:
+    import lightning as L
+    from hydra.conf import HydraConf
+
+    from sparsecraft.data.datamodule import SceneDataModule
+    from sparsecraft.export.mesh import Mesh
+    from sparsecraft.system import SparseCraftSystem
 
 log = logging.getLogger("sparsecraft")
 
@@ -52,7 +61,7 @@ def check_resumable(output_dir: Path, resolved: dict) -> None:
         log.warning("resuming with changed config sections: %s", ", ".join(changed))
 
 
-def instantiate_node(node, name: str, **kwargs):
+def instantiate_node(node: DictConfig, name: str, **kwargs: Any) -> Any:
     """hydra.utils.instantiate that names the config group when the node does not fit its target."""
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
@@ -65,7 +74,7 @@ def instantiate_node(node, name: str, **kwargs):
         ) from error
 
 
-def build(cfg: DictConfig):
+def build(cfg: DictConfig) -> tuple[SceneDataModule, SparseCraftSystem, L.Trainer, dict[str, L.Callback]]:
     """Instantiate (datamodule, system, trainer, callbacks) from a composed config."""
     import lightning as L
 
@@ -97,7 +106,7 @@ def build(cfg: DictConfig):
     return datamodule, system, trainer, callbacks
 
 
-def mesh_metrics(scene_mesh, datamodule, samples: int) -> dict[str, float]:
+def mesh_metrics(scene_mesh: Mesh | None, datamodule: SceneDataModule, samples: int) -> dict[str, float]:
     """Chamfer scores of the scene-frame mesh against the exact GT of a synthetic scene, restricted to
     what the training views see (see eval.chamfer.synthetic_mesh_scores); empty for real data."""
     from sparsecraft.eval.chamfer import synthetic_mesh_scores
@@ -121,7 +130,12 @@ def mesh_metrics(scene_mesh, datamodule, samples: int) -> dict[str, float]:
 
 
 def dtu_metrics(
-    scene_mesh, datamodule, eval_dir: str, output_dir: Path, backend: str, face_test: str = "faces"
+    scene_mesh: Mesh,
+    datamodule: SceneDataModule,
+    eval_dir: str,
+    output_dir: Path,
+    backend: str,
+    face_test: str = "faces",
 ) -> dict:
     """The DTU protocol on the exported mesh: SparseNeuS cleaning with the training views' masks, the
     cleaned mesh written to ``mesh/mesh_dtu_clean.ply`` (millimetres), then DTUeval-python's Chamfer
@@ -216,7 +230,7 @@ def run_stages(cfg: DictConfig) -> tuple[str, ...]:
     return tuple(stage for stage in STAGES if wanted[stage])
 
 
-def interrupted(trainer, last: Path, signal_name: str, save: bool) -> Interrupted:
+def interrupted(trainer: L.Trainer, last: Path, signal_name: str, save: bool) -> Interrupted:
     """The error that ends a run stopped by a signal, after writing ``last`` (during training)."""
     import signal
 
@@ -230,7 +244,7 @@ def interrupted(trainer, last: Path, signal_name: str, save: bool) -> Interrupte
     )
 
 
-def _train(cfg: DictConfig, hydra_config) -> dict:
+def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     import lightning as L
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
@@ -284,7 +298,9 @@ def _train(cfg: DictConfig, hydra_config) -> dict:
         metrics.update(mesh_metrics(exporter.scene_mesh, datamodule, cfg.chamfer_samples))
         metrics["mesh/path"] = str(exporter.world_path) if exporter.world_path else "none"
         evaluation = cfg.get("evaluation") or {}
-        if evaluation.get("dtu_eval_dir"):
+        if evaluation.get("dtu_eval_dir") and exporter.scene_mesh is None:
+            metrics["dtu/scores_unavailable"] = "the SDF has no zero crossing: no mesh to score"
+        elif evaluation.get("dtu_eval_dir"):
             metrics.update(
                 dtu_metrics(
                     exporter.scene_mesh,

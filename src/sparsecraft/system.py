@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any
 
 import lightning as L
 import torch
@@ -16,6 +17,11 @@ from sparsecraft.model import SparseCraftModel
 from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
 from sparsecraft.render.renderer import next_train_ray_count
 from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR, WarmupThenExponentialLR
+
+if TYPE_CHECKING:
+    from lightning.pytorch.utilities.types import STEP_OUTPUT
+
+    from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +147,7 @@ class SparseCraftSystem(L.LightningModule):
         return cos_anneal(self.global_step, end)
 
     # ----------------------------------------------------------- training
-    def training_step(self, batch, batch_idx):
+    def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor | None:
         step = self.global_step
         weights = self.losses.at(step)
         rays = self.ray_sampler.sample(int(self.train_num_rays))
@@ -227,7 +233,7 @@ class SparseCraftSystem(L.LightningModule):
         last = getattr(callback, "last_model_path", "") or ""
         return f"the last good checkpoint {last} is kept" if last else "no checkpoint was written yet"
 
-    def on_before_optimizer_step(self, optimizer) -> None:
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         gradients = [
             p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None
         ]
@@ -242,7 +248,7 @@ class SparseCraftSystem(L.LightningModule):
                 parameter.grad = None
         self.skip_nonfinite_step("a gradient")
 
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+    def on_train_batch_end(self, outputs: STEP_OUTPUT, batch: torch.Tensor, batch_idx: int) -> None:
         if not all_finite([p.detach() for p in self.parameters()]):
             raise NonFiniteError(
                 f"step {self.global_step}: the parameters became non-finite after an optimiser step; "
@@ -280,7 +286,7 @@ class SparseCraftSystem(L.LightningModule):
         return terms
 
     # -------------------------------------------------------- evaluation
-    def render_view(self, scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
+    def render_view(self, scene: Scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
         """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, with
         the datamodule's evaluation target as ``gt``."""
         from sparsecraft.scene.cameras import image_rays
@@ -313,7 +319,7 @@ class SparseCraftSystem(L.LightningModule):
         if getattr(self._trainer, "received_sigterm", False):
             raise SIGTERMException
 
-    def validation_step(self, batch, batch_idx):
+    def validation_step(self, batch: torch.Tensor, batch_idx: int) -> dict[str, torch.Tensor]:
         scene = self.trainer.datamodule.val_scene
         background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
         out = self.render_view(scene, int(batch[0]), background)
@@ -321,7 +327,7 @@ class SparseCraftSystem(L.LightningModule):
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
         return out
 
-    def test_step(self, batch, batch_idx):
+    def test_step(self, batch: torch.Tensor, batch_idx: int) -> dict[str, torch.Tensor | str]:
         from sparsecraft.eval.image_metrics import image_metrics
 
         scene = self.trainer.datamodule.test_scene
@@ -359,7 +365,7 @@ class SparseCraftSystem(L.LightningModule):
         return summary
 
     # -------------------------------------------------------- optimiser
-    def configure_optimizers(self):
+    def configure_optimizers(self) -> dict[str, Any]:
         settings = self.optimizer_settings
         groups = []
         for name in ("sdf_field", "radiance_field", "background_field"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -54,7 +55,7 @@ def idle_thread_count(wanted: int) -> int:
 
 
 @contextmanager
-def cpu_threads(num_threads: int | None):
+def cpu_threads(num_threads: int | None) -> Iterator[None]:
     """Run the block with ``num_threads`` torch CPU threads (None: torch's setting capped to the idle
     cores), restoring the previous setting afterwards."""
     previous_threads = torch.get_num_threads()

@@ -188,6 +188,7 @@ class RunViewer:
         if mesh.is_empty:
             return
         self.mesh = self.server.scene.add_mesh_trimesh("/mesh", mesh.to_trimesh())
+        self.mesh.visible = self.layer_toggles["mesh"].value  # a refreshed mesh keeps the layer's state
         self.mesh_faces = len(mesh.faces)
 
     def show_losses(self, steps: np.ndarray, losses: np.ndarray) -> None:

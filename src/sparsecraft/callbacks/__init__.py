@@ -1,5 +1,7 @@
 """Lightning callbacks: they orchestrate schedules, occupancy updates, exports and images."""
 
+from __future__ import annotations
+
 from sparsecraft.callbacks.checkpoint_io import AtomicCheckpointIO
 from sparsecraft.callbacks.mesh_export import MeshExport
 from sparsecraft.callbacks.occupancy import OccupancyUpdate

@@ -7,7 +7,9 @@ from __future__ import annotations
 import io
 import os
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
@@ -16,7 +18,7 @@ from sparsecraft.errors import CheckpointError, NonFiniteError
 from sparsecraft.scene.io import atomic_write_bytes
 
 
-def _tensors(value, prefix: str):
+def _tensors(value: object, prefix: str) -> Iterator[tuple[str, torch.Tensor]]:
     if isinstance(value, torch.Tensor):
         yield prefix, value
     elif isinstance(value, dict):
@@ -60,7 +62,9 @@ def check_checkpoint(path: str | os.PathLike) -> None:
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any | None = None
+    ) -> None:
         path = Path(path)
         bad = nonfinite_tensors(checkpoint)
         if bad:

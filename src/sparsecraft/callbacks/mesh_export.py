@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import lightning as L
 import numpy as np
@@ -19,6 +21,14 @@ from sparsecraft.export.mesh import (
     write_mesh_atomic,
 )
 
+if TYPE_CHECKING:
+    from lightning.pytorch.utilities.types import STEP_OUTPUT
+
+    from sparsecraft.data.datamodule import SceneDataModule
+    from sparsecraft.model import SparseCraftModel
+    from sparsecraft.scene.scene import Scene
+    from sparsecraft.system import SparseCraftSystem
+
 log = logging.getLogger(__name__)
 
 
@@ -32,7 +42,12 @@ def check_carve_mode(mode: str) -> str:
 
 
 def export_model_mesh(
-    model, resolution: int, coarse_resolution: int | None, device, region=None, on_block=None
+    model: SparseCraftModel,
+    resolution: int,
+    coarse_resolution: int | None,
+    device: torch.device | str,
+    region: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> Mesh:
     """Scene-frame mesh of a SparseCraftModel with FD normals and diffuse vertex colours.
 
@@ -46,7 +61,9 @@ def export_model_mesh(
     return attach_normals_and_colours(mesh, model.geometry, model.radiance_field.diffuse_rgb, device=device)
 
 
-def constrained_region(scene, mode: str, trained_on_masks: bool, device):
+def constrained_region(
+    scene: Scene, mode: str, trained_on_masks: bool, device: torch.device | str
+) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """The part of space the training views constrain, as points (P, 3) -> (P,) bool, or None.
 
     ``hull``: the visual hull of the training masks (dilated as DTU's cleaning dilates them);
@@ -71,7 +88,7 @@ def constrained_region(scene, mode: str, trained_on_masks: bool, device):
     return lambda points: in_visual_hull(points, masks, intrinsics, scene_to_camera)
 
 
-def clean_mesh(mesh: Mesh, scene, min_component_faces: int) -> tuple[Mesh, np.ndarray, dict]:
+def clean_mesh(mesh: Mesh, scene: Scene, min_component_faces: int) -> tuple[Mesh, np.ndarray, dict]:
     """The surface the training views of ``scene`` see (scene frame): the DTU cleaning
     (:func:`sparsecraft.eval.dtu.clean_dtu_mesh`) with the scene's object masks, or with the whole
     images when it has none. Returns the cleaned mesh (possibly empty), the indices (K,) of its faces in
@@ -122,13 +139,20 @@ class MeshExport(L.Callback):
         self.world_path: Path | None = None
         self.scene_mesh: Mesh | None = None
 
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+    def on_train_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: SparseCraftSystem,
+        outputs: STEP_OUTPUT,
+        batch: torch.Tensor,
+        batch_idx: int,
+    ) -> None:
         step = trainer.global_step
         if self.every_n_steps and step % self.every_n_steps == 0:
             self.log_preview(trainer, pl_module)
 
     @torch.no_grad()
-    def log_preview(self, trainer, pl_module) -> None:
+    def log_preview(self, trainer: L.Trainer, pl_module: SparseCraftSystem) -> None:
         mesh = export_model_mesh(pl_module.model, self.preview_resolution, None, pl_module.device)
         if mesh.is_empty:
             return
@@ -147,7 +171,7 @@ class MeshExport(L.Callback):
                 )
 
     @torch.no_grad()
-    def export(self, pl_module, datamodule) -> Path | None:
+    def export(self, pl_module: SparseCraftSystem, datamodule: SceneDataModule) -> Path | None:
         """Extract, colour and write the mesh of the datamodule's training scene; returns the world-frame
         PLY path (None if empty)."""
         pl_module.eval()
@@ -186,7 +210,7 @@ class MeshExport(L.Callback):
                 )
         return self.world_path
 
-    def on_train_end(self, trainer, pl_module) -> None:
+    def on_train_end(self, trainer: L.Trainer, pl_module: SparseCraftSystem) -> None:
         self.export(pl_module, trainer.datamodule)
         if self.every_n_steps:
             self.log_preview(trainer, pl_module)

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import lightning as L
 
 from sparsecraft.schedules import ProgressiveLevels, per_level_scale, progressive_fd_eps
+
+if TYPE_CHECKING:
+    import torch
+
+    from sparsecraft.system import SparseCraftSystem
 
 
 class ProgressiveSchedule(L.Callback):
@@ -54,10 +61,12 @@ class ProgressiveSchedule(L.Callback):
             datamodule.regenerate_taylor_pool(self.sigma_factor * eps)
             self._pool_ready = True
 
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: SparseCraftSystem, batch: torch.Tensor, batch_idx: int
+    ) -> None:
         self.apply(trainer, pl_module)
 
-    def on_validation_start(self, trainer, pl_module) -> None:
+    def on_validation_start(self, trainer: L.Trainer, pl_module: SparseCraftSystem) -> None:
         # Evaluation after a resume (or test without fit) must see the levels of the current step.
         pl_module.model.set_progress(
             self.sdf_levels(trainer.global_step),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -37,7 +38,7 @@ def visual_grid(out: dict) -> torch.Tensor:
     return torch.cat([p.float().cpu() for p in panels], dim=1)
 
 
-def _tensorboard(trainer: L.Trainer):
+def _tensorboard(trainer: L.Trainer) -> Any:
     for logger in trainer.loggers:
         experiment = getattr(logger, "experiment", None)
         if experiment is not None and hasattr(experiment, "add_image"):
@@ -49,7 +50,13 @@ class ValidationImages(L.Callback):
     """Writes each validation render as an rgb | gt | depth | normal grid to TensorBoard."""
 
     def on_validation_batch_end(
-        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: dict[str, torch.Tensor] | None,
+        batch: torch.Tensor,
+        batch_idx: int,
+        dataloader_idx: int = 0,
     ) -> None:
         board = _tensorboard(trainer)
         if board is None or outputs is None:
@@ -63,7 +70,15 @@ class TestRenders(L.Callback):
     def __init__(self, output_dir: str) -> None:
         self.output_dir = Path(output_dir)
 
-    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+    def on_test_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: dict[str, torch.Tensor | str],
+        batch: torch.Tensor,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
         stem = Path(outputs["name"]).stem
         panels = {
             "pred": outputs["rgb"],

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import lightning as L
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 class _StepTokens(IterableDataset):
     """An endless stream of zeros: one token per optimisation step (max_steps ends training)."""
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[torch.Tensor]:
         while True:
             yield torch.zeros(1, dtype=torch.long)
 

@@ -5,6 +5,8 @@ The functions ``image_metrics.image_metrics`` and ``chamfer.chamfer`` are not re
 package attribute of the same name would shadow their modules (``import sparsecraft.eval.chamfer``).
 """
 
+from __future__ import annotations
+
 from sparsecraft.eval.chamfer import (
     nearest_distances,
     rasterize_first_hit,

@@ -10,17 +10,23 @@ the camera plane are skipped: every mesh evaluated here lies in front of its cam
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from sparsecraft.errors import EvaluationError
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 # Candidate (face, pixel) pairs handled at once by the rasteriser; bounds its memory (~100 MB).
 RASTER_CHUNK = 1_000_000
 
 
-def _points_array(points, name: str) -> np.ndarray:
+def _points_array(points: torch.Tensor | ArrayLike, name: str) -> np.ndarray:
     if isinstance(points, torch.Tensor):
         points = points.detach().cpu().numpy()
     array = np.asarray(points, dtype=np.float64)
@@ -31,7 +37,9 @@ def _points_array(points, name: str) -> np.ndarray:
     return array
 
 
-def _mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+def _mesh_arrays(
+    vertices: torch.Tensor | ArrayLike, faces: torch.Tensor | ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     vertices = _points_array(vertices, "vertices")
     if isinstance(faces, torch.Tensor):
         faces = faces.detach().cpu().numpy()
@@ -52,13 +60,13 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def sample_mesh_surface(
-    vertices,
-    faces,
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
     n: int | None = None,
     density: float | None = None,
     seed: int = 0,
     return_face_index: bool = False,
-):
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Uniform random points on a triangle mesh (area-weighted faces, uniform barycentrics).
 
     vertices: (V, 3); faces: (F, 3). Give either ``n`` points or ``density`` points per unit area.
@@ -87,7 +95,9 @@ def sample_mesh_surface(
     return (points, face_index) if return_face_index else points
 
 
-def nearest_distances(a, b, workers: int = -1) -> np.ndarray:
+def nearest_distances(
+    a: torch.Tensor | ArrayLike, b: torch.Tensor | ArrayLike, workers: int = -1
+) -> np.ndarray:
     """Distance from every point of ``a`` (N, 3) to its nearest neighbour in ``b`` (M, 3). Returns (N,)."""
     a, b = _points_array(a, "a"), _points_array(b, "b")
     if len(b) == 0:
@@ -108,7 +118,7 @@ def distance_scores(
     pred_to_gt: np.ndarray,
     gt_to_pred: np.ndarray,
     max_dist: float | None = None,
-    thresholds=(),
+    thresholds: Iterable[float] = (),
 ) -> dict[str, float]:
     """Accuracy/completeness/overall and precision/recall/F-score from the two distance sets.
 
@@ -129,7 +139,12 @@ def distance_scores(
     return scores
 
 
-def chamfer(pred_points, gt_points, max_dist: float | None = None, thresholds=()) -> dict[str, float]:
+def chamfer(
+    pred_points: torch.Tensor | ArrayLike,
+    gt_points: torch.Tensor | ArrayLike,
+    max_dist: float | None = None,
+    thresholds: Iterable[float] = (),
+) -> dict[str, float]:
     """Chamfer scores between point sets: accuracy = mean distance pred -> gt, completeness = gt -> pred,
     overall = their mean; plus precision/recall/F-score at ``thresholds`` (see :func:`distance_scores`).
 
@@ -147,7 +162,9 @@ def chamfer(pred_points, gt_points, max_dist: float | None = None, thresholds=()
 # --- visibility ---------------------------------------------------------------------------------------
 
 
-def _camera_arrays(intrinsics, world_to_camera) -> tuple[torch.Tensor, torch.Tensor]:
+def _camera_arrays(
+    intrinsics: torch.Tensor | ArrayLike, world_to_camera: torch.Tensor | ArrayLike
+) -> tuple[torch.Tensor, torch.Tensor]:
     intrinsics = torch.as_tensor(
         np.array(intrinsics) if not isinstance(intrinsics, torch.Tensor) else intrinsics
     )
@@ -165,7 +182,13 @@ def _camera_arrays(intrinsics, world_to_camera) -> tuple[torch.Tensor, torch.Ten
 
 
 def rasterize_first_hit(
-    vertices, faces, intrinsics, world_to_camera, height: int, width: int, chunk: int = RASTER_CHUNK
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    intrinsics: torch.Tensor | ArrayLike,
+    world_to_camera: torch.Tensor | ArrayLike,
+    height: int,
+    width: int,
+    chunk: int = RASTER_CHUNK,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Face index and depth of the first surface hit by the ray through every pixel centre.
 
@@ -256,7 +279,9 @@ def rasterize_first_hit(
     return face_buffer.reshape(height, width).numpy(), depth_buffer.reshape(height, width).numpy()
 
 
-def project_to_pixels(points: np.ndarray, intrinsics, world_to_camera) -> tuple[np.ndarray, np.ndarray]:
+def project_to_pixels(
+    points: np.ndarray, intrinsics: torch.Tensor | ArrayLike, world_to_camera: torch.Tensor | ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     """Continuous pixel positions (P, 2) as (x, y) and optical-axis depths (P,) of ``points`` (P, 3)."""
     intrinsics, world_to_camera = _camera_arrays(intrinsics, world_to_camera)
     k, w2c = intrinsics.numpy(), world_to_camera.numpy()
@@ -266,7 +291,9 @@ def project_to_pixels(points: np.ndarray, intrinsics, world_to_camera) -> tuple[
     return (camera_points @ k.T)[:, :2] / safe[:, None], depth
 
 
-def _camera_stack(intrinsics, scene_to_camera) -> tuple[np.ndarray, np.ndarray]:
+def _camera_stack(
+    intrinsics: torch.Tensor | ArrayLike, scene_to_camera: torch.Tensor | ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3, 3) intrinsics and (N, 4, 4) poses as float64 arrays; one (3, 3) intrinsics is shared."""
     scene_to_camera = np.asarray(
         scene_to_camera.detach().cpu() if isinstance(scene_to_camera, torch.Tensor) else scene_to_camera,
@@ -285,15 +312,15 @@ def _camera_stack(intrinsics, scene_to_camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def surface_points_seen(
-    vertices,
-    faces,
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
     points: np.ndarray,
     point_faces: np.ndarray,
-    intrinsics,
-    scene_to_camera,
+    intrinsics: torch.Tensor | ArrayLike,
+    scene_to_camera: torch.Tensor | ArrayLike,
     height: int,
     width: int,
-    masks=None,
+    masks: Sequence[torch.Tensor | ArrayLike] | np.ndarray | torch.Tensor | None = None,
     relative_depth_tolerance: float = 5e-3,
     cull_back_faces: bool = False,
 ) -> np.ndarray:
@@ -347,10 +374,10 @@ def surface_points_seen(
 
 
 def visible_surface_points(
-    vertices,
-    faces,
-    intrinsics,
-    scene_to_camera,
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    intrinsics: torch.Tensor | ArrayLike,
+    scene_to_camera: torch.Tensor | ArrayLike,
     height: int,
     width: int,
     n_points: int | None = 200_000,
@@ -360,7 +387,7 @@ def visible_surface_points(
     relative_depth_tolerance: float = 5e-3,
     cull_back_faces: bool = False,
     return_face_index: bool = False,
-):
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Surface points of a (ground-truth) mesh seen by at least ``min_views`` of the given cameras: the
     analogue of DTU's observation mask for scenes with an exact mesh. The surface is sampled with
     :func:`sample_mesh_surface` (``n_points`` or ``density``), each sample tested with
@@ -394,13 +421,13 @@ def visible_surface_points(
 
 
 def visible_faces(
-    vertices,
-    faces,
-    intrinsics,
-    scene_to_camera,
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    intrinsics: torch.Tensor | ArrayLike,
+    scene_to_camera: torch.Tensor | ArrayLike,
     height: int,
     width: int,
-    masks=None,
+    masks: Sequence[torch.Tensor | ArrayLike] | np.ndarray | torch.Tensor | None = None,
     min_views: int = 1,
     relative_depth_tolerance: float = 5e-3,
 ) -> np.ndarray:
@@ -432,17 +459,17 @@ def visible_faces(
 
 
 def synthetic_mesh_scores(
-    pred_vertices,
-    pred_faces,
-    gt_vertices,
-    gt_faces,
-    intrinsics,
-    scene_to_camera,
+    pred_vertices: torch.Tensor | ArrayLike,
+    pred_faces: torch.Tensor | ArrayLike,
+    gt_vertices: torch.Tensor | ArrayLike,
+    gt_faces: torch.Tensor | ArrayLike,
+    intrinsics: torch.Tensor | ArrayLike,
+    scene_to_camera: torch.Tensor | ArrayLike,
     height: int,
     width: int,
     n_points: int = 100_000,
     max_dist: float | None = 0.1,
-    thresholds=(0.01, 0.02),
+    thresholds: Iterable[float] = (0.01, 0.02),
 ) -> dict[str, float]:
     """Chamfer scores of a reconstructed mesh against an exact GT mesh, both in the scene frame, the
     analogue of the DTU protocol for scenes with exact ground truth:

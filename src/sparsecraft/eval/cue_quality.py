@@ -4,11 +4,15 @@ surface of a synthetic scene. Used by the MVS tests and by ``experiments/bench_m
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 
 from sparsecraft.scene.cameras import project
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 
 def _mask_lookup(masks: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -20,7 +24,9 @@ def _mask_lookup(masks: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tenso
     return inside, masks[views, rows.clamp(0, height - 1), cols.clamp(0, width - 1)]
 
 
-def mask_hull_metrics(scene, points: torch.Tensor, train_views: list[int], dilation_px: int = 2) -> dict:
+def mask_hull_metrics(
+    scene: Scene, points: torch.Tensor, train_views: list[int], dilation_px: int = 2
+) -> dict:
     """Cue points against the masks of every view of ``scene`` (points (M, 3) in its scene frame).
 
     Of the points that project inside all training masks (the object, not the table): the fraction that lies
@@ -49,7 +55,7 @@ def mask_hull_metrics(scene, points: torch.Tensor, train_views: list[int], dilat
     }
 
 
-def surface_metrics(scene, points: torch.Tensor, normals: torch.Tensor) -> dict:
+def surface_metrics(scene: Scene, points: torch.Tensor, normals: torch.Tensor) -> dict:
     """Cue points (M, 3) and normals (M, 3) against a synthetic scene's exact SDF, in units of the scene
     radius: median and 90th-percentile |SDF|, and the median angle (degrees) between the normals and the SDF
     gradient (NaN for an empty cloud)."""

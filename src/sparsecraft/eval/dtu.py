@@ -14,9 +14,10 @@ an option without rtree, which is not a dependency.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.io
@@ -38,6 +39,20 @@ from sparsecraft.eval.chamfer import (
     visible_faces,
 )
 from sparsecraft.scene.cameras import decompose_projection, image_rays
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    # A prediction for evaluate_dtu: a mesh / point-cloud file, a mesh, a point cloud, (V, F), or points.
+    Prediction = (
+        str
+        | os.PathLike[str]
+        | trimesh.Trimesh
+        | trimesh.PointCloud
+        | tuple[torch.Tensor | ArrayLike, torch.Tensor | ArrayLike]
+        | torch.Tensor
+        | ArrayLike
+    )
 
 # SparseNeuS cleaning and DTUeval-python defaults.
 MASK_DILATION = 11
@@ -74,7 +89,7 @@ def ellipse_kernel(size: int) -> np.ndarray:
     return kernel
 
 
-def binarise_mask(mask) -> np.ndarray:
+def binarise_mask(mask: torch.Tensor | ArrayLike) -> np.ndarray:
     """A mask image as bool (H, W): uint8-like values > 128 (the official threshold), floats > 128/255.
 
     mask: (H, W) or (H, W, C) (channel 0 is used, as the official script reads mask images).
@@ -91,7 +106,7 @@ def binarise_mask(mask) -> np.ndarray:
     return mask > 128.0 / 255.0
 
 
-def dilate_masks(masks, size: int = MASK_DILATION) -> list[np.ndarray]:
+def dilate_masks(masks: Iterable[torch.Tensor | ArrayLike], size: int = MASK_DILATION) -> list[np.ndarray]:
     """Binarised masks dilated with the ``size`` x ``size`` ellipse. masks: (N, H, W[, C]) or a list."""
     kernel = ellipse_kernel(size)
     return [scipy.ndimage.binary_dilation(binarise_mask(mask), structure=kernel) for mask in masks]
@@ -115,7 +130,7 @@ def dtu_projections(cameras: Mapping, view_ids: Sequence[int]) -> tuple[np.ndarr
     return np.stack(projections), np.asarray(cameras[f"scale_mat_{view_ids[0]}"], dtype=np.float64)
 
 
-def _cameras_from_projections(projections) -> list[tuple[np.ndarray, np.ndarray]]:
+def _cameras_from_projections(projections: ArrayLike) -> list[tuple[np.ndarray, np.ndarray]]:
     cameras = []
     for index, projection in enumerate(np.asarray(projections, dtype=np.float64)):
         try:
@@ -125,7 +140,11 @@ def _cameras_from_projections(projections) -> list[tuple[np.ndarray, np.ndarray]
     return cameras
 
 
-def vertex_mask_counts(vertices, masks: Sequence[np.ndarray], cameras) -> np.ndarray:
+def vertex_mask_counts(
+    vertices: torch.Tensor | ArrayLike,
+    masks: Sequence[np.ndarray],
+    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> np.ndarray:
     """In how many views each vertex projects inside the (dilated) mask. vertices: (V, 3); masks: N
     bool (H_i, W_i); cameras: N (K (3, 3), world_to_camera (4, 4)). Returns (V,) int64.
 
@@ -160,7 +179,11 @@ def ray_backend(backend: str = "auto") -> str:
 
 
 def faces_hit_in_masks(
-    vertices, faces, masks: Sequence[np.ndarray], cameras, backend: str = "auto"
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    masks: Sequence[np.ndarray],
+    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+    backend: str = "auto",
 ) -> np.ndarray:
     """Faces hit first by at least one ray through a mask pixel centre of any view.
 
@@ -191,7 +214,12 @@ def faces_hit_in_masks(
     return hit
 
 
-def faces_seen_in_masks(vertices, faces, masks: Sequence[np.ndarray], cameras) -> np.ndarray:
+def faces_seen_in_masks(
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    masks: Sequence[np.ndarray],
+    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> np.ndarray:
     """Faces seen (centroid unoccluded, :func:`sparsecraft.eval.chamfer.visible_faces`) inside the
     mask of at least one view. vertices: (V, 3); faces: (F, 3); masks: N bool (H_i, W_i); cameras: N
     (K, world_to_camera). Returns (F,) bool."""
@@ -232,7 +260,11 @@ def large_component_faces(faces: np.ndarray, min_faces: int = MIN_COMPONENT_FACE
 
 
 def largest_piece_outside_hull(
-    vertices, faces, masks: Sequence[np.ndarray], cameras, dilation: int = MASK_DILATION
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    masks: Sequence[np.ndarray],
+    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+    dilation: int = MASK_DILATION,
 ) -> float:
     """Share of the mesh's faces in its largest edge-connected piece outside the views' visual hull
     (:func:`sparsecraft.scene.visual_hull.in_visual_hull` of the face centroids, masks dilated with the
@@ -279,11 +311,11 @@ class CleanedMesh:
 
 
 def clean_dtu_mesh(
-    vertices,
-    faces,
-    masks,
-    projections,
-    scale_mat,
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    masks: Iterable[torch.Tensor | ArrayLike],
+    projections: ArrayLike,
+    scale_mat: ArrayLike,
     dilation: int = MASK_DILATION,
     min_views: int = MIN_VIEWS,
     min_component_faces: int = MIN_COMPONENT_FACES,
@@ -354,7 +386,10 @@ def clean_dtu_mesh(
 
 
 def sample_mesh_dtu(
-    vertices, faces, density: float = SAMPLE_DENSITY_MM, chunk: int = 4_000_000
+    vertices: torch.Tensor | ArrayLike,
+    faces: torch.Tensor | ArrayLike,
+    density: float = SAMPLE_DENSITY_MM,
+    chunk: int = 4_000_000,
 ) -> np.ndarray:
     """DTUeval-python's deterministic triangle sampling, plus the mesh vertices.
 
@@ -401,7 +436,9 @@ def sample_mesh_dtu(
     return np.concatenate(samples, axis=0)
 
 
-def radius_downsample(points, radius: float = DOWNSAMPLE_DENSITY_MM, seed: int | None = 0) -> np.ndarray:
+def radius_downsample(
+    points: torch.Tensor | ArrayLike, radius: float = DOWNSAMPLE_DENSITY_MM, seed: int | None = 0
+) -> np.ndarray:
     """DTUeval-python's downsampling: shuffle, then greedily keep a point unless an earlier kept point
     lies within ``radius`` (every dropped point is within ``radius`` of a kept one).
 
@@ -437,7 +474,7 @@ DTU_EVAL_LAYOUTS = (
 )
 
 
-def find_dtu_eval_files(eval_dir, scan_id: int) -> dict[str, Path]:
+def find_dtu_eval_files(eval_dir: str | os.PathLike[str], scan_id: int) -> dict[str, Path]:
     """Paths of ``stl{scan:03d}_total.ply``, ``ObsMask{scan}_10.mat`` and ``Plane{scan}.mat`` under
     ``eval_dir``, in the official layout (``Points/stl/`` + ``ObsMask/``), inside ``MVS Data/``, or flat.
     Raises EvaluationError naming each missing file and where it was looked for."""
@@ -473,7 +510,7 @@ def _load_mat(path: Path, keys: Sequence[str]) -> dict:
     return content
 
 
-def load_observation_mask(path) -> tuple[np.ndarray, np.ndarray, float]:
+def load_observation_mask(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, float]:
     """``ObsMask{scan}_10.mat``: the boolean voxel grid (X, Y, Z), its bounding box BB (2, 3) and voxel
     size Res (mm)."""
     path = Path(path)
@@ -486,7 +523,7 @@ def load_observation_mask(path) -> tuple[np.ndarray, np.ndarray, float]:
     return obs_mask, bounding_box, resolution
 
 
-def load_ground_plane(path) -> np.ndarray:
+def load_ground_plane(path: str | os.PathLike[str]) -> np.ndarray:
     """``Plane{scan}.mat``: the plane P (4,); points x with P . (x, 1) > 0 are above it."""
     path = Path(path)
     plane = np.asarray(_load_mat(path, ("P",))["P"], dtype=np.float64).reshape(-1)
@@ -495,7 +532,7 @@ def load_ground_plane(path) -> np.ndarray:
     return plane
 
 
-def load_points(path) -> np.ndarray:
+def load_points(path: str | os.PathLike[str]) -> np.ndarray:
     """Vertices of a PLY (or any trimesh-readable) point cloud or mesh, (N, 3) float64."""
     path = Path(path)
     try:
@@ -511,15 +548,15 @@ def load_points(path) -> np.ndarray:
 
 
 def dtu_scores(
-    data_points,
-    stl_points,
+    data_points: torch.Tensor | ArrayLike,
+    stl_points: torch.Tensor | ArrayLike,
     obs_mask: np.ndarray,
     bounding_box: np.ndarray,
     resolution: float,
     plane: np.ndarray,
     patch_size: float = PATCH_SIZE_MM,
     max_dist: float = MAX_DIST_MM,
-    thresholds=THRESHOLDS_MM,
+    thresholds: Iterable[float] = THRESHOLDS_MM,
 ) -> dict[str, float]:
     """Accuracy, completeness, overall and P/R/F of DTUeval-python from already-downsampled points.
 
@@ -556,7 +593,7 @@ def dtu_scores(
     return scores
 
 
-def _prediction_points(prediction, density: float) -> np.ndarray:
+def _prediction_points(prediction: Prediction, density: float) -> np.ndarray:
     if isinstance(prediction, (str, os.PathLike)):
         path = Path(prediction)
         try:
@@ -576,14 +613,14 @@ def _prediction_points(prediction, density: float) -> np.ndarray:
 
 
 def evaluate_dtu(
-    prediction,
+    prediction: Prediction,
     scan_id: int,
-    eval_dir,
+    eval_dir: str | os.PathLike[str],
     sample_density: float = SAMPLE_DENSITY_MM,
     downsample_density: float = DOWNSAMPLE_DENSITY_MM,
     patch_size: float = PATCH_SIZE_MM,
     max_dist: float = MAX_DIST_MM,
-    thresholds=THRESHOLDS_MM,
+    thresholds: Iterable[float] = THRESHOLDS_MM,
     seed: int | None = 0,
 ) -> dict[str, float]:
     """DTU Chamfer of a cleaned mesh (or point cloud) in DTU millimetres.

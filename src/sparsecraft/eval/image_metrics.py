@@ -15,12 +15,16 @@ Masked ("object") protocols, chosen by ``protocol``:
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from sparsecraft.errors import EvaluationError
 from sparsecraft.eval.lpips_vgg import LpipsVGG, load_lpips_vgg
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 PROTOCOLS = ("regnerf", "official")
 
@@ -30,14 +34,14 @@ SSIM_K1 = 0.01
 SSIM_K2 = 0.03
 
 
-def _as_tensor(image, name: str) -> torch.Tensor:
+def _as_tensor(image: torch.Tensor | ArrayLike, name: str) -> torch.Tensor:
     tensor = torch.as_tensor(np.asarray(image) if not isinstance(image, torch.Tensor) else image)
     if tensor.dim() < 3 or tensor.shape[-1] != 3:
         raise EvaluationError(f"{name}: expected (H, W, 3) or (B, H, W, 3), got {tuple(tensor.shape)}")
     return tensor.to(torch.float64)
 
 
-def _as_mask(mask, image: torch.Tensor) -> torch.Tensor:
+def _as_mask(mask: torch.Tensor | ArrayLike, image: torch.Tensor) -> torch.Tensor:
     mask = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
     mask = mask.to(image.device)
     if mask.dim() == image.dim():  # (..., H, W, 1) or (..., H, W, 3): one value per pixel expected
@@ -47,7 +51,9 @@ def _as_mask(mask, image: torch.Tensor) -> torch.Tensor:
     return mask
 
 
-def psnr(pred, gt, mask=None) -> torch.Tensor:
+def psnr(
+    pred: torch.Tensor | ArrayLike, gt: torch.Tensor | ArrayLike, mask: torch.Tensor | ArrayLike | None = None
+) -> torch.Tensor:
     """Peak signal-to-noise ratio for data range 1: -10 log10(MSE).
 
     pred, gt: (..., H, W, 3); mask: (..., H, W) bool (or nonzero = inside), MSE over those pixels and all
@@ -69,7 +75,7 @@ def psnr(pred, gt, mask=None) -> torch.Tensor:
     return -10.0 * torch.log10(mse)
 
 
-def ssim_map(pred, gt) -> torch.Tensor:
+def ssim_map(pred: torch.Tensor | ArrayLike, gt: torch.Tensor | ArrayLike) -> torch.Tensor:
     """SSIM map of skimage's ``structural_similarity(channel_axis=-1, data_range=1)`` defaults.
 
     7x7 uniform window, K1 0.01, K2 0.03, sample covariances (N/(N-1)). Only windows that lie fully inside
@@ -109,7 +115,9 @@ def ssim_map(pred, gt) -> torch.Tensor:
     return values.reshape(*batch_shape, out_h, out_w, 3)
 
 
-def ssim(pred, gt, mask=None) -> torch.Tensor:
+def ssim(
+    pred: torch.Tensor | ArrayLike, gt: torch.Tensor | ArrayLike, mask: torch.Tensor | ArrayLike | None = None
+) -> torch.Tensor:
     """Mean SSIM, equal to skimage's ``structural_similarity(..., channel_axis=-1, data_range=1.0)``.
 
     pred, gt: (..., H, W, 3). mask: optional (..., H, W); the SSIM map (windows centred 3 pixels or more
@@ -128,7 +136,7 @@ def ssim(pred, gt, mask=None) -> torch.Tensor:
     return (values * inside).sum(dim=(-2, -1)) / count
 
 
-def lpips(pred, gt, model: LpipsVGG) -> torch.Tensor:
+def lpips(pred: torch.Tensor | ArrayLike, gt: torch.Tensor | ArrayLike, model: LpipsVGG) -> torch.Tensor:
     """LPIPS-VGG distance. pred, gt: (..., H, W, 3) in [0, 1]. Returns (...) float64 on the CPU.
 
     Images are moved to the model's device and dtype (the model decides where the network runs).
@@ -148,7 +156,7 @@ def lpips(pred, gt, model: LpipsVGG) -> torch.Tensor:
     return distance.to(device="cpu", dtype=torch.float64).reshape(batch_shape)
 
 
-def regnerf_average(psnr_values, ssim_values, lpips_values) -> float:
+def regnerf_average(psnr_values: ArrayLike, ssim_values: ArrayLike, lpips_values: ArrayLike) -> float:
     """RegNeRF's "average" error: per image the geometric mean of (10^(-PSNR/10), sqrt(1-SSIM), LPIPS),
     then the mean over images. Each argument: a float or a sequence (one value per image)."""
     psnr_values = np.atleast_1d(np.asarray(psnr_values, dtype=np.float64))
@@ -178,7 +186,13 @@ def default_lpips_model() -> LpipsVGG | str:
     return _AUTO_MODEL["model"]
 
 
-def composite_for_protocol(pred, gt, mask, protocol: str, mask_threshold: float = 1.0):
+def composite_for_protocol(
+    pred: torch.Tensor | ArrayLike,
+    gt: torch.Tensor | ArrayLike,
+    mask: torch.Tensor | ArrayLike,
+    protocol: str,
+    mask_threshold: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The images and PSNR mask of a masked protocol.
 
     pred, gt: (H, W, 3); mask: (H, W) soft or binary. Returns (pred_composited, gt_composited,
@@ -199,9 +213,9 @@ def composite_for_protocol(pred, gt, mask, protocol: str, mask_threshold: float 
 
 
 def image_metrics(
-    pred,
-    gt,
-    mask=None,
+    pred: torch.Tensor | ArrayLike,
+    gt: torch.Tensor | ArrayLike,
+    mask: torch.Tensor | ArrayLike | None = None,
     lpips_model: LpipsVGG | str | None = None,
     protocol: str = "regnerf",
     mask_threshold: float = 1.0,
@@ -232,7 +246,9 @@ def image_metrics(
     elif lpips_model is not None:
         model = lpips_model
 
-    def add(prefix: str, image_a, image_b, psnr_mask=None):
+    def add(
+        prefix: str, image_a: torch.Tensor, image_b: torch.Tensor, psnr_mask: torch.Tensor | None = None
+    ) -> None:
         results[prefix + "psnr"] = float(psnr(image_a, image_b, psnr_mask))
         results[prefix + "ssim"] = float(ssim(image_a, image_b))
         if model is not None:

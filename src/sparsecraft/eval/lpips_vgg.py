@@ -19,6 +19,7 @@ import os
 import pickle
 import tarfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -238,7 +239,7 @@ def sha256_of(data: bytes) -> str:
 class _NumpyOnlyUnpickler(pickle.Unpickler):
     """Unpickles plain numpy arrays and dicts; any other global in the stream is refused."""
 
-    def find_class(self, module: str, name: str):
+    def find_class(self, module: str, name: str) -> Any:
         allowed = {
             ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
             ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,

@@ -11,12 +11,16 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
 from sparsecraft.errors import CheckpointError, SparseCraftError
+
+if TYPE_CHECKING:
+    from sparsecraft.model import SparseCraftModel
 
 
 def locate(target: str) -> tuple[Path, Path]:
@@ -37,7 +41,7 @@ def locate(target: str) -> tuple[Path, Path]:
     return run_dir, checkpoint
 
 
-def load_model(run_dir: Path, checkpoint: Path, device: str = "cpu"):
+def load_model(run_dir: Path, checkpoint: Path, device: str = "cpu") -> tuple[SparseCraftModel, int]:
     """The SparseCraftModel of a run at the checkpoint's step, and that step."""
     from hydra.utils import instantiate
 

@@ -44,7 +44,7 @@ class Mesh:
         faces = self.faces[face_index]
         used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
 
-        def pick(values):
+        def pick(values: np.ndarray | None) -> np.ndarray | None:
             return None if values is None else values[used]
 
         return Mesh(
@@ -66,7 +66,14 @@ def _grid_axes(lower: np.ndarray, upper: np.ndarray, resolution: int) -> list[np
 
 
 @torch.no_grad()
-def _evaluate_block(sdf_fn, xs, ys, zs, device, chunk) -> np.ndarray:
+def _evaluate_block(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    xs: np.ndarray,
+    ys: np.ndarray,
+    zs: np.ndarray,
+    device: torch.device | str,
+    chunk: int,
+) -> np.ndarray:
     grid = torch.stack(
         torch.meshgrid(
             torch.as_tensor(xs, dtype=torch.float32),

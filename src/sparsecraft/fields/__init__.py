@@ -3,6 +3,8 @@
 Nothing here imports Lightning, datasets or rendering code; everything runs on CPU and CUDA.
 """
 
+from __future__ import annotations
+
 from sparsecraft.fields.background import BackgroundField, contract_unbounded_sphere, trunc_exp
 from sparsecraft.fields.hash_grid import (
     HashGrid,

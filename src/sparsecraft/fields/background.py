@@ -7,6 +7,8 @@ and mapped to [0, 1]^3 for a small progressive hash grid. A density MLP gives 8 
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -22,12 +24,12 @@ class _TruncExp(torch.autograd.Function):
     """exp(x) forward; backward uses exp(min(x, 15)) so that large pre-activations cannot blow up."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x)
         return torch.exp(x)
 
     @staticmethod
-    def backward(ctx, grad_output: torch.Tensor) -> torch.Tensor:
+    def backward(ctx: Any, grad_output: torch.Tensor) -> torch.Tensor:
         (x,) = ctx.saved_tensors
         return grad_output * torch.exp(x.clamp(max=TRUNC_EXP_MAX_EXPONENT))
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import torch
 
@@ -66,7 +67,9 @@ class _FusedEncode(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, points, table, layout: tuple, n_levels: int, on_triton: bool):
+    def forward(
+        ctx: Any, points: torch.Tensor, table: torch.Tensor, layout: tuple, n_levels: int, on_triton: bool
+    ) -> torch.Tensor:
         ctx.save_for_backward(points)
         ctx.grid_layout, ctx.n_entries = layout, table.shape[0]
         ctx.n_levels, ctx.on_triton = n_levels, on_triton
@@ -76,7 +79,7 @@ class _FusedEncode(torch.autograd.Function):
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out):
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[None, torch.Tensor, None, None, None]:
         (points,) = ctx.saved_tensors
         layout, n_entries, n_levels = ctx.grid_layout, ctx.n_entries, ctx.n_levels
         if ctx.on_triton:
@@ -103,7 +106,7 @@ class FusedHashGrid(HashGrid):
     this class inherits, which computes the same function.
     """
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._layouts: dict[tuple[str, bool], tuple] = {}
 

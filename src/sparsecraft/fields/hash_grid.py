@@ -19,6 +19,7 @@ The progressive schedule of SparseCraft (method brief, section 3) lives here too
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -216,7 +217,9 @@ class HashGrid(ProgressiveLevelState, nn.Module):
         with torch.no_grad():
             self.table.copy_(flat.reshape(self.n_entries, self.n_features_per_level))
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+    def _load_from_state_dict(
+        self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any
+    ) -> None:
         table = state_dict.get(prefix + "table")
         feature_major = (self.n_features_per_level, self.n_entries)
         if table is not None and tuple(table.shape) == feature_major != tuple(self.table.shape):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import importlib
 import logging
+from types import ModuleType
 
 import torch
 from torch import nn
@@ -31,7 +32,7 @@ log = logging.getLogger(__name__)
 BACKENDS = ("auto", "torch", "fused", "tcnn")
 
 
-def import_tcnn():
+def import_tcnn() -> ModuleType | None:
     """The ``tinycudann`` module, or None when it is not installed or cannot load its CUDA library."""
     try:
         return importlib.import_module("tinycudann")

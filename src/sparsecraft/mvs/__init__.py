@@ -6,8 +6,11 @@ known-pose SIFT triangulation), ``colmap_dense`` (COLMAP PatchMatch + fusion, CU
 and ``file`` (a user's PLY). Entry point: :func:`extract_cues`.
 """
 
+from __future__ import annotations
+
+from sparsecraft.mvs.cloud import MVSCues
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
-from sparsecraft.mvs.cues import BACKEND_CONFIGS, MVSConfig, MVSCues, extract_cues, make_config
+from sparsecraft.mvs.cues import BACKEND_CONFIGS, BACKENDS, MVSConfig, extract_cues, make_config
 from sparsecraft.mvs.file_backend import FileConfig
 from sparsecraft.mvs.patchmatch import PatchMatchConfig
 from sparsecraft.mvs.planesweep import PlaneSweepConfig
@@ -15,6 +18,7 @@ from sparsecraft.mvs.ply import PlyCloud, read_ply, write_ply
 
 __all__ = [
     "BACKEND_CONFIGS",
+    "BACKENDS",
     "ColmapDenseConfig",
     "ColmapSparseConfig",
     "FileConfig",

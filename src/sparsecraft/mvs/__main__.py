@@ -19,10 +19,14 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import yaml
 
 from sparsecraft.errors import ConfigError, SparseCraftError
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger("sparsecraft.mvs")
 
@@ -58,7 +62,7 @@ def parse_arguments(argv: list[str]) -> tuple[dict, dict]:
     return options, overrides
 
 
-def load_scene(options: dict):
+def load_scene(options: dict) -> tuple[Scene, list[int]]:
     """The scene named by ``data`` and the view positions to use."""
     from sparsecraft.scene.splits import resolve_views
 

@@ -12,13 +12,21 @@ from __future__ import annotations
 import contextlib
 import logging
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from sparsecraft.errors import MVSError
+
+if TYPE_CHECKING:
+    import pycolmap
+
+    from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +76,7 @@ class ColmapDenseConfig(ColmapSparseConfig):
     fusion_max_normal_error: float = 10.0
 
 
-def _import_pycolmap():
+def _import_pycolmap() -> ModuleType:
     try:
         import pycolmap
     except ImportError as error:
@@ -77,7 +85,7 @@ def _import_pycolmap():
 
 
 @contextlib.contextmanager
-def _workspace(folder: str | None):
+def _workspace(folder: str | None) -> Iterator[Path]:
     if folder:
         path = Path(folder)
         path.mkdir(parents=True, exist_ok=True)
@@ -87,7 +95,7 @@ def _workspace(folder: str | None):
             yield Path(tmp)
 
 
-def image_names(scene) -> list[str]:
+def image_names(scene: Scene) -> list[str]:
     """Unique PNG file names for the scene's views (COLMAP identifies images by name)."""
     names = [Path(name).stem + ".png" for name in scene.names]
     if len(set(names)) != len(names):
@@ -95,7 +103,7 @@ def image_names(scene) -> list[str]:
     return names
 
 
-def write_images(scene, folder: Path) -> list[str]:
+def write_images(scene: Scene, folder: Path) -> list[str]:
     """Save the scene's images as 8-bit PNGs in ``folder``. Returns their names (position order)."""
     from PIL import Image
 
@@ -107,7 +115,9 @@ def write_images(scene, folder: Path) -> list[str]:
     return names
 
 
-def known_pose_model(scene, workspace: Path, cfg: ColmapSparseConfig):
+def known_pose_model(
+    scene: Scene, workspace: Path, cfg: ColmapSparseConfig
+) -> tuple[pycolmap.Reconstruction, Path, Path, list[str]]:
     """Features, matches and a pycolmap Reconstruction holding the scene's cameras (scene frame, PINHOLE,
     per view) with no points. Returns (reconstruction, database path, image folder, names)."""
     pycolmap = _import_pycolmap()
@@ -162,7 +172,9 @@ def known_pose_model(scene, workspace: Path, cfg: ColmapSparseConfig):
     return reconstruction, database_path, image_dir, names
 
 
-def triangulate(scene, workspace: Path, cfg: ColmapSparseConfig):
+def triangulate(
+    scene: Scene, workspace: Path, cfg: ColmapSparseConfig
+) -> tuple[pycolmap.Reconstruction, Path, Path, list[str]]:
     """Known-pose triangulation. Returns (reconstruction with points, database path, image folder, names)."""
     pycolmap = _import_pycolmap()
     reconstruction, database_path, image_dir, names = known_pose_model(scene, workspace, cfg)
@@ -182,7 +194,7 @@ def triangulate(scene, workspace: Path, cfg: ColmapSparseConfig):
     return triangulated, database_path, image_dir, names
 
 
-def colmap_sparse(scene, cfg: ColmapSparseConfig) -> dict:
+def colmap_sparse(scene: Scene, cfg: ColmapSparseConfig) -> dict:
     """The ``colmap_sparse`` backend. scene: restricted to the views to use. Returns points, normals, colours
     (M, 3) in the scene frame and info."""
     from sparsecraft.mvs.normals import orient_towards_cameras, pca_normals
@@ -217,7 +229,7 @@ def colmap_sparse(scene, cfg: ColmapSparseConfig) -> dict:
     }
 
 
-def colours_from_views(points: torch.Tensor, scene, visibility: torch.Tensor) -> torch.Tensor:
+def colours_from_views(points: torch.Tensor, scene: Scene, visibility: torch.Tensor) -> torch.Tensor:
     """Mean bilinear image colour over the views that see each point.
 
     points: (M, 3) scene frame; visibility: (M, N) bool (rows with no view fall back to every view the point
@@ -244,7 +256,7 @@ def colours_from_views(points: torch.Tensor, scene, visibility: torch.Tensor) ->
     return (total / weights.sum(0).clamp_min(1.0)).T
 
 
-def colmap_dense(scene, cfg: ColmapDenseConfig) -> dict:
+def colmap_dense(scene: Scene, cfg: ColmapDenseConfig) -> dict:
     """The ``colmap_dense`` backend (COLMAP PatchMatch stereo + fusion); needs pycolmap built with CUDA."""
     from sparsecraft.mvs.ply import read_ply
 

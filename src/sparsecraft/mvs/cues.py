@@ -13,95 +13,51 @@ import hashlib
 import io
 import json
 import logging
-import os
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from sparsecraft.errors import ConfigError, MVSError
-from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig
-from sparsecraft.mvs.file_backend import FileConfig
-from sparsecraft.mvs.patchmatch import PatchMatchConfig
-from sparsecraft.mvs.planesweep import PlaneSweepConfig, viewing_angles
+from sparsecraft.mvs.cloud import MVSCues
+from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig, colmap_dense, colmap_sparse
+from sparsecraft.mvs.file_backend import FileConfig, cues_from_file
+from sparsecraft.mvs.patchmatch import PatchMatchConfig, run_patchmatch
+from sparsecraft.mvs.planesweep import PlaneSweepConfig, run_planesweep, viewing_angles
 from sparsecraft.scene.io import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger(__name__)
 
 # Bump when the cache layout changes; edits to the backends' sources change the key by themselves.
 CACHE_FORMAT = "mvs-cache-1"
 
-BACKEND_CONFIGS = {
-    "patchmatch": PatchMatchConfig,
-    "planesweep": PlaneSweepConfig,
-    "colmap_sparse": ColmapSparseConfig,
-    "colmap_dense": ColmapDenseConfig,
-    "file": FileConfig,
+# The one registry of backends: name -> (its config dataclass, the function that runs it on a Scene and
+# returns points, normals, colours (M, 3) in the scene frame and an info dict). A config's ``backend``
+# field defaults to its name, and a Hydra node is recognised by its ``_target_``.
+BACKENDS: dict[str, tuple[type, Callable[..., dict]]] = {
+    "patchmatch": (PatchMatchConfig, run_patchmatch),
+    "planesweep": (PlaneSweepConfig, run_planesweep),
+    "colmap_sparse": (ColmapSparseConfig, colmap_sparse),
+    "colmap_dense": (ColmapDenseConfig, colmap_dense),
+    "file": (FileConfig, cues_from_file),
 }
+BACKEND_CONFIGS = {name: config for name, (config, _) in BACKENDS.items()}
 MVSConfig = PatchMatchConfig | PlaneSweepConfig | ColmapSparseConfig | ColmapDenseConfig | FileConfig
 
 # Config fields that do not change the backend's output and so stay out of the cache key.
 _NOT_IN_KEY = {"cache_dir", "min_points", "device", "chunk", "tile_rows", "workspace", "num_threads"}
 
 
-@dataclass
-class MVSCues:
-    """An oriented, coloured point cloud.
-
-    points: (M, 3) float32; normals: (M, 3) float32 unit; colours: (M, 3) float32 in [0, 1].
-    frame: "scene" (the normalised training frame, the default) or "world" (the input data's frame).
-    from_cache: whether extract_cues loaded it from the cache. info: backend diagnostics (counts, timings).
-    """
-
-    points: torch.Tensor
-    normals: torch.Tensor
-    colours: torch.Tensor
-    frame: str = "scene"
-    backend: str = ""
-    view_ids: list[int] = field(default_factory=list)
-    from_cache: bool = False
-    info: dict = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.points.shape[0])
-
-    def to_world(self, scene) -> MVSCues:
-        """The same cloud in the scene's world frame (points by the similarity, normals by its rotation)."""
-        if self.frame == "world":
-            return self
-        points, normals = transform_cloud(scene.scene_to_world, self.points, self.normals)
-        return dataclasses.replace(self, points=points, normals=normals, frame="world")
-
-    def to_scene(self, scene) -> MVSCues:
-        """The same cloud in the scene (training) frame."""
-        if self.frame == "scene":
-            return self
-        points, normals = transform_cloud(scene.world_to_scene, self.points, self.normals)
-        return dataclasses.replace(self, points=points, normals=normals, frame="scene")
-
-    def save_ply(self, path: str | os.PathLike, scene) -> Path:
-        """Write the cloud in the WORLD frame (where users overlay it on their data) as a binary PLY."""
-        from sparsecraft.mvs.ply import write_ply
-
-        world = self.to_world(scene)
-        return write_ply(path, world.points, world.normals, world.colours)
-
-
-def transform_cloud(similarity: torch.Tensor, points: torch.Tensor, normals: torch.Tensor):
-    """Apply a (4, 4) similarity to points (M, 3) and its rotation to normals (M, 3). Returns float32."""
-    similarity = similarity.to(torch.float64)
-    scale = torch.linalg.det(similarity[:3, :3]).abs() ** (1.0 / 3.0)
-    rotation = similarity[:3, :3] / scale
-    new_points = points.to(torch.float64) @ similarity[:3, :3].T + similarity[:3, 3]
-    new_normals = torch.nn.functional.normalize(normals.to(torch.float64) @ rotation.T, dim=-1)
-    return new_points.float(), new_normals.float()
-
-
 # --------------------------------------------------------------------------------------------- config
-def make_config(cfg=None, **overrides) -> MVSConfig:
+def make_config(cfg: MVSConfig | Mapping[str, Any] | str | None = None, **overrides: Any) -> MVSConfig:
     """A backend config from a dataclass, a mapping with a ``backend`` key (e.g. a Hydra DictConfig),
     a backend name, or None (the patchmatch default). Unknown keys raise ConfigError naming them."""
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
@@ -112,6 +68,9 @@ def make_config(cfg=None, **overrides) -> MVSConfig:
         values = {"backend": cfg}
     elif isinstance(cfg, Mapping) or hasattr(cfg, "items"):
         values = {str(k): v for k, v in cfg.items() if k != "_target_"}
+        target = cfg.get("_target_")
+        if target is not None and "backend" not in values:
+            values["backend"] = backend_of_target(str(target))
     else:
         raise ConfigError(
             f"mvs: expected a config dataclass, mapping or backend name, got {type(cfg).__name__}"
@@ -129,7 +88,12 @@ def make_config(cfg=None, **overrides) -> MVSConfig:
 
 
 # ------------------------------------------------------------------------------------------ extraction
-def extract_cues(scene, views: Sequence[int] | None = None, cfg=None, **overrides) -> MVSCues:
+def extract_cues(
+    scene: Scene,
+    views: Sequence[int] | None = None,
+    cfg: MVSConfig | Mapping[str, Any] | str | None = None,
+    **overrides: Any,
+) -> MVSCues:
     """MVS cues of ``scene`` from the views at positions ``views`` (all views when None).
 
     Returns MVSCues in the scene frame. Raises MVSError for fewer than 2 views, camera centres that (nearly)
@@ -174,28 +138,23 @@ def extract_cues(scene, views: Sequence[int] | None = None, cfg=None, **override
     return cues
 
 
-def run_backend(scene, cfg: MVSConfig) -> dict:
-    """Dispatch on the config's exact type (ColmapDenseConfig extends ColmapSparseConfig); each backend
-    returns points, normals, colours (M, 3) in the scene frame and an info dict."""
-    from sparsecraft.mvs.colmap_backends import colmap_dense, colmap_sparse
-    from sparsecraft.mvs.file_backend import cues_from_file
-    from sparsecraft.mvs.patchmatch import run_patchmatch
-    from sparsecraft.mvs.planesweep import run_planesweep
-
-    backends = {
-        PatchMatchConfig: run_patchmatch,
-        PlaneSweepConfig: run_planesweep,
-        ColmapSparseConfig: colmap_sparse,
-        ColmapDenseConfig: colmap_dense,
-        FileConfig: cues_from_file,
-    }
-    backend = backends.get(type(cfg))
-    if backend is None:
-        raise ConfigError(f"mvs: no backend for config type {type(cfg).__name__}")
-    return backend(scene, cfg)
+def backend_of_target(target: str) -> str:
+    """The backend whose config class ``target`` (a Hydra ``_target_``) names; ConfigError otherwise."""
+    for name, (config, _) in BACKENDS.items():
+        if target == f"{config.__module__}.{config.__qualname__}":
+            return name
+    raise ConfigError(f"mvs._target_: {target!r} is no MVS backend config; known: {', '.join(BACKENDS)}")
 
 
-def check_baseline(scene, backend: str, relative_tolerance: float = 1e-3) -> None:
+def run_backend(scene: Scene, cfg: MVSConfig) -> dict:
+    """Run the backend ``cfg.backend`` names (see ``BACKENDS``) on ``scene``."""
+    entry = BACKENDS.get(cfg.backend)
+    if entry is None or not isinstance(cfg, entry[0]):
+        raise ConfigError(f"mvs: no backend {cfg.backend!r} for config type {type(cfg).__name__}")
+    return entry[1](scene, cfg)
+
+
+def check_baseline(scene: Scene, backend: str, relative_tolerance: float = 1e-3) -> None:
     """MVSError when all camera centres (nearly) coincide: depth cannot be triangulated."""
     centres = scene.camera_centres_scene.to(torch.float64)
     spread = torch.cdist(centres, centres).max()
@@ -208,7 +167,12 @@ def check_baseline(scene, backend: str, relative_tolerance: float = 1e-3) -> Non
         )
 
 
-def clean_cloud(points, normals, colours, radius: float = 1.0):
+def clean_cloud(
+    points: torch.Tensor | ArrayLike,
+    normals: torch.Tensor | ArrayLike,
+    colours: torch.Tensor | ArrayLike,
+    radius: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, int]]:
     """Float32 tensors; drop non-finite entries, zero normals and points outside the sphere of ``radius``;
     normalise normals; clamp colours to [0, 1]. Returns points, normals, colours and a dict of drop counts."""
     points = torch.as_tensor(points, dtype=torch.float32).reshape(-1, 3)
@@ -235,7 +199,7 @@ def clean_cloud(points, normals, colours, radius: float = 1.0):
     )
 
 
-def baseline_angles(scene) -> list[tuple[int, int, float]]:
+def baseline_angles(scene: Scene) -> list[tuple[int, int, float]]:
     """(view id, view id, degrees) for every pair of views: the angle between their directions from the
     scene centre, which is what makes stereo hard (25-40 degrees is wide, over 60 rarely matches)."""
     angles = viewing_angles(scene.camera_centres_scene)
@@ -243,7 +207,7 @@ def baseline_angles(scene) -> list[tuple[int, int, float]]:
     return [(ids[i], ids[j], float(angles[i, j])) for i in range(len(ids)) for j in range(i + 1, len(ids))]
 
 
-def _check_count(cues: MVSCues, cfg: MVSConfig, scene) -> MVSCues:
+def _check_count(cues: MVSCues, cfg: MVSConfig, scene: Scene) -> MVSCues:
     if len(cues) < cfg.min_points:
         detail = ", ".join(f"{k}={v}" for k, v in cues.info.items() if k.startswith("dropped") and v)
         pairs = sorted(baseline_angles(scene), key=lambda pair: pair[2])[:6]
@@ -261,7 +225,7 @@ def _check_count(cues: MVSCues, cfg: MVSConfig, scene) -> MVSCues:
 # ---------------------------------------------------------------------------------------------- cache
 # The sources whose edits can change a cached cloud.
 _BACKEND_SOURCES = (
-    "cues.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py", "colmap_backends.py",
+    "cues.py", "cloud.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py", "colmap_backends.py",
     "file_backend.py", "ply.py",
 )  # fmt: skip
 
@@ -276,7 +240,7 @@ def code_digest() -> str:
     return digest.hexdigest()[:16]
 
 
-def data_digest(scene, cfg: MVSConfig) -> str:
+def data_digest(scene: Scene, cfg: MVSConfig) -> str:
     """A digest of the selected views' pixels and cameras (one name may label differently made scenes)."""
     digest = hashlib.blake2b(digest_size=16)
     for tensor in (scene.images, scene.intrinsics, scene.scene_to_camera):
@@ -293,7 +257,7 @@ def data_digest(scene, cfg: MVSConfig) -> str:
     return digest.hexdigest()
 
 
-def cache_key(scene, cfg: MVSConfig) -> dict:
+def cache_key(scene: Scene, cfg: MVSConfig) -> dict:
     """What a cached cloud depends on: scene name, view ids, image size, backend parameters, code, data."""
     params = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_IN_KEY}
     return {
@@ -341,7 +305,7 @@ def save_cached(path: Path, key: dict, cues: MVSCues) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def _jsonable(value) -> bool:
+def _jsonable(value: object) -> bool:
     try:
         json.dumps(value)
     except (TypeError, ValueError):

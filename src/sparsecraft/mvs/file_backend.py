@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from sparsecraft.errors import ConfigError, MVSError
+from sparsecraft.mvs.cloud import transform_cloud
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger(__name__)
 
@@ -33,14 +38,13 @@ class FileConfig:
     recompute_colours: bool = False
 
 
-def cues_from_file(scene, cfg: FileConfig) -> dict:
+def cues_from_file(scene: Scene, cfg: FileConfig) -> dict:
     """Read ``cfg.path`` and return points, normals, colours (M, 3) in the scene frame plus info.
 
     Raises MVSError naming the file when it is empty or all its points are NaN; NaN points are dropped
     with their count logged and reported in info.
     """
     from sparsecraft.mvs.colmap_backends import colours_from_views
-    from sparsecraft.mvs.cues import transform_cloud
     from sparsecraft.mvs.normals import orient_towards_cameras, pca_normals, zbuffer_visibility
     from sparsecraft.mvs.ply import read_ply
 

@@ -16,7 +16,9 @@ from sparsecraft.mvs.normals import backproject_depth
 from sparsecraft.scene.cameras import invert_rigid
 
 
-def _project(points: torch.Tensor, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor):
+def _project(
+    points: torch.Tensor, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """points: (P, 3); intrinsics: (3, 3); scene_to_camera: (4, 4). Returns pixels (P, 2), depth (P,)."""
     cam = points @ scene_to_camera[:3, :3].T + scene_to_camera[:3, 3]
     pix = cam @ intrinsics.T
@@ -151,7 +153,13 @@ def median_footprint(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch
     return selected.median()
 
 
-def voxel_merge(points, normals, colours, weights, voxel_size: float):
+def voxel_merge(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    colours: torch.Tensor,
+    weights: torch.Tensor,
+    voxel_size: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Merge points falling in the same voxel into their weighted mean (normals re-normalised).
 
     points, normals, colours: (M, 3); weights: (M,). Returns the merged four arrays (K, ...).
@@ -160,7 +168,7 @@ def voxel_merge(points, normals, colours, weights, voxel_size: float):
     unique, inverse = torch.unique(keys, dim=0, return_inverse=True)
     total = torch.zeros(len(unique), dtype=points.dtype, device=points.device).index_add_(0, inverse, weights)
 
-    def mean(values):
+    def mean(values: torch.Tensor) -> torch.Tensor:
         summed = torch.zeros(len(unique), values.shape[1], dtype=values.dtype, device=values.device)
         summed.index_add_(0, inverse, values * weights[:, None])
         return summed / total[:, None]

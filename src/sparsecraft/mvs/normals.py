@@ -77,7 +77,7 @@ def normals_from_depth(
     pad_valid = F.pad(valid[None, None].float(), (s, s, s, s))[0, 0] > 0
     height, width = depth.shape
 
-    def shifted(tensor, dy, dx):
+    def shifted(tensor: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
         return tensor[s + dy : s + dy + height, s + dx : s + dx + width]
 
     ok = valid.clone()

@@ -67,7 +67,9 @@ class TaylorPairPool:
         self._device_pool = None
         self.sigma = float(sigma)
 
-    def sample(self, n: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None):
+    def sample(
+        self, n: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """n pairs: dict of query (n, 3), point (n, 3), normal (n, 3), colour (n, 3) on ``device``."""
         if self._pool is None:
             raise MVSError("Taylor pair pool sampled before regenerate(sigma) was called")

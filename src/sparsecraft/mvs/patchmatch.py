@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +44,9 @@ from sparsecraft.mvs.planesweep import (
 from sparsecraft.progress import report
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 from sparsecraft.threads import cpu_threads
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 # (row, column) offsets of the neighbours whose planes a pixel tries: odd offsets, so all are of the other
 # checkerboard colour; near ones spread a plane smoothly, far ones jump over small bad patches.
@@ -271,7 +275,7 @@ def _hypotheses(
         inverses.append(torch.where(usable, inverse, own_inverse))
     low, high = level.inverse_low[rows, cols], level.inverse_high[rows, cols]
 
-    def uniform(shape=rows.shape):
+    def uniform(shape: torch.Size = rows.shape) -> torch.Tensor:
         return torch.rand(shape, generator=generator, device=rows.device, dtype=own_inverse.dtype)
 
     span = high - low
@@ -407,7 +411,7 @@ def _upsample_planes(coarse: PlaneMaps, coarse_level: _Level, fine: _Level) -> P
     size = fine.reference.shape
     points = coarse_level.rays / coarse.inverse.clamp_min(1e-8)[..., None]
 
-    def nearest(tensor):
+    def nearest(tensor: torch.Tensor) -> torch.Tensor:
         channels_last = tensor.dim() == 3
         x = tensor.permute(2, 0, 1)[None] if channels_last else tensor[None, None]
         x = F.interpolate(x.float(), size=size, mode="nearest")[0]
@@ -456,7 +460,7 @@ def patchmatch_view(
     return planes, previous
 
 
-def run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
+def run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
     """The ``patchmatch`` backend: per-view plane maps, filtering, multi-view-consistent fusion.
 
     scene: a Scene restricted to the views to use. Returns dict with points, normals, colours (M, 3) float32
@@ -469,7 +473,7 @@ def run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
         return _run_patchmatch(scene, cfg)
 
 
-def _run_patchmatch(scene, cfg: PatchMatchConfig) -> dict:
+def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
     device = torch.device(cfg.device) if cfg.device else scene.images.device
     images = scene.images.to(device=device, dtype=torch.float32)
     gray = to_gray(images)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -21,6 +22,9 @@ import torch.nn.functional as F
 from sparsecraft.errors import MVSError
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 from sparsecraft.threads import cpu_threads
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 # Windows whose weighted intensity variance is below this (intensities in [0, 1]) carry no texture to match.
 MIN_WINDOW_VARIANCE = 1e-5
@@ -298,7 +302,7 @@ def _sweep_rows(
     near: torch.Tensor,
     far: torch.Tensor,
     cfg: PlaneSweepConfig,
-):
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Streaming winner-take-all over all planes for a band of reference rows.
 
     reference, ref_mean, ref_var, near, far: (R, W); sources: (S, H', W'); rotated: (S, R, W, 3) the
@@ -363,7 +367,12 @@ def _sweep_rows(
     return best, best_index, cost_before, cost_after
 
 
-def window_offsets(window: int, dilation: int, dtype=torch.float32, device=None) -> torch.Tensor:
+def window_offsets(
+    window: int,
+    dilation: int,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
     """Pixel offsets (window*window, 2) as (dx, dy) of a square window with the given sample spacing."""
     half = window // 2
     steps = torch.arange(-half, half + 1, dtype=dtype, device=device) * dilation
@@ -585,7 +594,15 @@ def refine_slanted(
     return new_depth, new_score, converged
 
 
-def _auto_num_depths(ref_intrinsics, src_intrinsics, ref_to_src, near, far, candidate, cfg) -> int:
+def _auto_num_depths(
+    ref_intrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    ref_to_src: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    candidate: torch.Tensor,
+    cfg: PlaneSweepConfig,
+) -> int:
     """Planes needed so that consecutive ones move a pixel by about ``depth_step_px`` in the sources."""
     rows, cols = torch.nonzero(candidate, as_tuple=True)
     stride = max(1, rows.numel() // 2000)
@@ -605,7 +622,7 @@ def _auto_num_depths(ref_intrinsics, src_intrinsics, ref_to_src, near, far, cand
     return int(min(max(count, 16), cfg.max_depths))
 
 
-def sweep_all_views(scene, cfg: PlaneSweepConfig) -> dict:
+def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     """Depth maps of every view of ``scene`` (already restricted to the views to use): fronto-parallel
     sweep, then slanted-window refinement, then confidence filtering.
 
@@ -661,7 +678,7 @@ def sweep_all_views(scene, cfg: PlaneSweepConfig) -> dict:
                 cfg,
             )
 
-            def upsample(tensor):
+            def upsample(tensor: torch.Tensor) -> torch.Tensor:
                 return F.interpolate(tensor[None, None].float(), size=(height, width), mode="nearest")[0, 0]
 
             depth, score = upsample(coarse.depth), upsample(coarse.score)
@@ -720,7 +737,7 @@ def sweep_all_views(scene, cfg: PlaneSweepConfig) -> dict:
     }
 
 
-def run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
+def run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     """The ``planesweep`` backend: depth maps, depth-map normals, multi-view-consistent fusion.
 
     scene: a Scene restricted to the views to use. Returns dict with points, normals, colours (M, 3) float32
@@ -730,7 +747,7 @@ def run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
         return _run_planesweep(scene, cfg)
 
 
-def _run_planesweep(scene, cfg: PlaneSweepConfig) -> dict:
+def _run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
 
     sweep = sweep_all_views(scene, cfg)

@@ -4,13 +4,19 @@ the vertex element of ASCII / binary PLY files (the layout COLMAP's ``fused.ply`
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sparsecraft.errors import MVSError
 from sparsecraft.scene.io import atomic_write_bytes
+
+if TYPE_CHECKING:
+    import torch
+    from numpy.typing import ArrayLike
 
 # PLY scalar type names (both spellings) -> numpy type codes without byte order.
 _PLY_TYPES = {
@@ -33,7 +39,12 @@ class PlyCloud:
     colours: np.ndarray | None
 
 
-def write_ply(path: str | os.PathLike, points, normals, colours) -> Path:
+def write_ply(
+    path: str | os.PathLike,
+    points: torch.Tensor | ArrayLike,
+    normals: torch.Tensor | ArrayLike,
+    colours: torch.Tensor | ArrayLike,
+) -> Path:
     """Write a binary little-endian PLY with float xyz, float normals and uchar colours, atomically.
 
     points, normals: (M, 3) arrays or tensors; colours: (M, 3) in [0, 1] (rounded to 0..255).
@@ -87,7 +98,7 @@ def read_ply(path: str | os.PathLike) -> PlyCloud:
     if not {"x", "y", "z"} <= set(names):
         raise MVSError(f"{path}: vertex element has no x, y, z properties (found {list(names)})")
 
-    def stack(keys):
+    def stack(keys: Iterable[str]) -> np.ndarray:
         return np.stack([vertex[k].astype(np.float64) for k in keys], axis=-1)
 
     points = stack("xyz")
@@ -102,7 +113,7 @@ def read_ply(path: str | os.PathLike) -> PlyCloud:
     return PlyCloud(points=points, normals=normals, colours=colours)
 
 
-def _parse_header(lines: list[str], path: Path):
+def _parse_header(lines: list[str], path: Path) -> tuple[str, list[tuple[str, int, list]]]:
     """Returns the format string and a list of (element name, count, properties); a property is
     (name, numpy code) or (name, (count code, item code)) for lists."""
     fmt = None
@@ -132,7 +143,7 @@ def _parse_header(lines: list[str], path: Path):
     return fmt, elements
 
 
-def _read_elements(body: bytes, fmt: str, elements, path: Path) -> np.ndarray:
+def _read_elements(body: bytes, fmt: str, elements: list[tuple[str, int, list]], path: Path) -> np.ndarray:
     """The vertex records as a numpy structured array (elements before 'vertex' are skipped)."""
     if fmt == "ascii":
         lines = body.decode("ascii", errors="replace").splitlines()
@@ -171,7 +182,7 @@ def _read_elements(body: bytes, fmt: str, elements, path: Path) -> np.ndarray:
     raise MVSError(f"{path}: no vertex element")
 
 
-def _as_numpy(array) -> np.ndarray:
+def _as_numpy(array: torch.Tensor | ArrayLike) -> np.ndarray:
     if hasattr(array, "detach"):
         array = array.detach().cpu().numpy()
     return np.asarray(array, dtype=np.float64)

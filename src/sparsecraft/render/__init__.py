@@ -3,6 +3,8 @@
 Knows nothing of datasets or Lightning; neural fields come in as plain callables (see ``renderer``).
 """
 
+from __future__ import annotations
+
 from sparsecraft.render.composite import (
     accumulate_along_rays,
     composite_depth,

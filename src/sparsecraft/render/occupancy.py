@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from sparsecraft.errors import ConfigError
-from sparsecraft.render.marching import random_integers, random_uniform
+from sparsecraft.render.rng import random_integers, random_uniform
 
 
 def sdf_occupancy(sdf: torch.Tensor, inv_s: torch.Tensor | float, step_size: float) -> torch.Tensor:

@@ -29,7 +29,7 @@ from sparsecraft.render.composite import (
 )
 from sparsecraft.render.marching import march_background, march_rays, ray_aabb_intersect
 from sparsecraft.render.occupancy import OccupancyGrid
-from sparsecraft.render.opacity import density_alpha, get_opacity_model
+from sparsecraft.render.opacity import OpacityModel, density_alpha, get_opacity_model
 from sparsecraft.render.rays import RayBundle, RaySamples
 
 SdfFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
@@ -188,7 +188,7 @@ def shade_samples(
     bundle: RayBundle,
     sdf_fn: SdfFn,
     color_fn: ColorFn,
-    alpha_fn,
+    alpha_fn: OpacityModel,
     inv_s: torch.Tensor | float,
     cos_anneal_ratio: float,
     carried: torch.Tensor | None = None,
@@ -228,7 +228,7 @@ def shade_in_waves(
     bundle: RayBundle,
     sdf_fn: SdfFn,
     color_fn: ColorFn,
-    alpha_fn,
+    alpha_fn: OpacityModel,
     inv_s: torch.Tensor | float,
     cos_anneal_ratio: float,
     threshold: float,

@@ -1,1 +1,3 @@
 """scene"""
+
+from __future__ import annotations

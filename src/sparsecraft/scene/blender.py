@@ -99,7 +99,7 @@ def _intrinsics(keys: dict, width: int, height: int, where: str) -> np.ndarray:
     return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def opengl_camera_to_world_to_opencv(transform_matrix, where: str) -> np.ndarray:
+def opengl_camera_to_world_to_opencv(transform_matrix: object, where: str) -> np.ndarray:
     """OpenGL camera-to-world (3, 4) or (4, 4) -> OpenCV world-to-camera (4, 4).
 
     The rotation block must be orthonormal within 1e-4 (it is then snapped to the nearest rotation);
@@ -130,7 +130,7 @@ def opengl_camera_to_world_to_opencv(transform_matrix, where: str) -> np.ndarray
 def _blender_normalisation(
     world_to_camera: torch.Tensor,
     rule: str,
-    stored,
+    stored: object,
     target_camera_distance: float,
     object_radius: float | None,
     where: str,

@@ -5,10 +5,15 @@ All functions are pure and work on torch tensors; batch dimensions are explicit 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from sparsecraft.errors import CameraError
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 # Flips y and z: OpenGL camera axes (x right, y up, z backward) <-> OpenCV camera axes.
 OPENGL_TO_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
@@ -62,7 +67,9 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> torch.Tenso
     return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
 
 
-def project(points: torch.Tensor, intrinsics: torch.Tensor, world_to_camera: torch.Tensor):
+def project(
+    points: torch.Tensor, intrinsics: torch.Tensor, world_to_camera: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Project points into one or many cameras.
 
     points: (P, 3); intrinsics: (N, 3, 3); world_to_camera: (N, 4, 4).
@@ -79,7 +86,12 @@ def project(points: torch.Tensor, intrinsics: torch.Tensor, world_to_camera: tor
     return pix[..., :2] / safe_z, depth
 
 
-def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
+def pixel_grid(
+    height: int,
+    width: int,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
     """Pixel-centre coordinates (H, W, 2) as (x, y) = (col + 0.5, row + 0.5)."""
     ys, xs = torch.meshgrid(
         torch.arange(height, dtype=dtype, device=device) + 0.5,
@@ -128,7 +140,9 @@ def vertical_fov(intrinsics: torch.Tensor, height: int) -> float:
     return float(2.0 * np.arctan(0.5 * height / float(intrinsics[1, 1])))
 
 
-def image_rays(intrinsics: torch.Tensor, world_to_camera: torch.Tensor, height: int, width: int):
+def image_rays(
+    intrinsics: torch.Tensor, world_to_camera: torch.Tensor, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """All rays of one image.
 
     intrinsics: (3, 3); world_to_camera: (4, 4). Returns origins and directions, each (H, W, 3), float32.
@@ -174,7 +188,11 @@ def decompose_projection(projection: np.ndarray, name: str = "projection") -> tu
     return K, world_to_camera
 
 
-def similarity_matrix(scale: float, rotation=None, translation=None) -> torch.Tensor:
+def similarity_matrix(
+    scale: float,
+    rotation: torch.Tensor | ArrayLike | None = None,
+    translation: torch.Tensor | ArrayLike | None = None,
+) -> torch.Tensor:
     """A (4, 4) similarity x -> scale * R x + t (float64)."""
     transform = torch.eye(4, dtype=torch.float64)
     rot = (

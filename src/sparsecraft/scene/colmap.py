@@ -25,6 +25,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -41,6 +42,9 @@ from sparsecraft.scene.io import (
     write_image_atomic,
 )
 from sparsecraft.scene.scene import Scene
+
+if TYPE_CHECKING:
+    import pycolmap
 
 NORMALISATIONS = ("cameras", "lookat", "points")
 POINTS_INLIER_PERCENTILES = (5.0, 95.0)
@@ -134,7 +138,7 @@ def scene_to_world_for(
 
 
 # -------------------------------------------------------------- camera models
-def _camera_intrinsics(camera, where: str) -> tuple[np.ndarray, dict[str, float]]:
+def _camera_intrinsics(camera: pycolmap.Camera, where: str) -> tuple[np.ndarray, dict[str, float]]:
     """pycolmap Camera -> K (3, 3) and distortion coefficients (OpenCV names)."""
     model = camera.model.name
     p = [float(v) for v in camera.params]
@@ -165,7 +169,7 @@ def _camera_intrinsics(camera, where: str) -> tuple[np.ndarray, dict[str, float]
     return K, distortion
 
 
-def _pose_matrix(image) -> np.ndarray:
+def _pose_matrix(image: pycolmap.Image) -> np.ndarray:
     """World-to-camera (4, 4) of a pycolmap Image (pycolmap 3.x property or 4.x method)."""
     pose = image.cam_from_world
     if callable(pose):
@@ -184,7 +188,7 @@ def find_model_dir(root: Path, sparse_dir: str = "sparse") -> Path:
     raise SceneError(f"no COLMAP model (cameras.bin / cameras.txt) in {candidates[0]} or {candidates[1]}")
 
 
-def read_reconstruction(model_dir: Path):
+def read_reconstruction(model_dir: Path) -> pycolmap.Reconstruction:
     """pycolmap.Reconstruction of a model folder, with SceneError naming it on failure."""
     import pycolmap
 
@@ -194,7 +198,7 @@ def read_reconstruction(model_dir: Path):
         raise SceneError(f"cannot read the COLMAP model in {model_dir}: {error}") from error
 
 
-def model_points(reconstruction) -> tuple[torch.Tensor, torch.Tensor]:
+def model_points(reconstruction: pycolmap.Reconstruction) -> tuple[torch.Tensor, torch.Tensor]:
     """3D points (P, 3) float64 and their colours (P, 3) float32 in [0, 1] of a pycolmap Reconstruction."""
     points = reconstruction.points3D
     if len(points) == 0:

@@ -201,7 +201,9 @@ def undistort_image(
     return sampled[0].permute(1, 2, 0).contiguous()
 
 
-def undistort_mask(mask: torch.Tensor | np.ndarray, intrinsics: torch.Tensor, coefficients: dict[str, float]):
+def undistort_mask(
+    mask: torch.Tensor | np.ndarray, intrinsics: torch.Tensor, coefficients: dict[str, float]
+) -> torch.Tensor:
     """Undistort a bool mask (H, W) like ``undistort_image`` and threshold at 0.5. Returns bool (H, W)."""
     mask = torch.as_tensor(np.asarray(mask), dtype=torch.float32)[..., None]
     return undistort_image(mask, intrinsics, coefficients)[..., 0] > 0.5

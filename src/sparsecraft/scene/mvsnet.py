@@ -324,7 +324,9 @@ def _read_images(
     return stack_images(arrays, paths)
 
 
-def _read_masks(folder: Path, stems: list[str], image_paths: list[Path], size: tuple[int, int]):
+def _read_masks(
+    folder: Path, stems: list[str], image_paths: list[Path], size: tuple[int, int]
+) -> torch.Tensor | None:
     """Masks (N, H, W) bool matched to the images by stem, or None when ``folder`` does not exist.
 
     size: (H, W) of the images. SceneError naming the file for a missing or extra mask or a size mismatch.

@@ -36,7 +36,7 @@ def compose_rotations(first: Mat3, then: Mat3) -> Mat3:
     return tuple(tuple(float(v) for v in row) for row in rot)  # type: ignore[return-value]
 
 
-def _tensor(values, like: torch.Tensor) -> torch.Tensor:
+def _tensor(values: Vec3 | tuple[Vec3, ...], like: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(values, dtype=like.dtype, device=like.device)
 
 

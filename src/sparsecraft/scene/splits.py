@@ -8,9 +8,9 @@ A spec is one of:
   (``coverage_views``): for photos in any order, e.g. a ``prepare``d capture;
 - ``None`` or ``"all"``: every view.
 
-Few-shot DTU protocols (the shared data README beside the repository, `../shared/data/README.md`): reconstruction sets follow SparseNeuS
-(set0 = 23, 24, 33; set1 = 42, 43, 44); novel view synthesis follows RegNeRF / pixelNeRF (training views
-are the first 3, 6 or 9 of 25, 22, 28, 40, 44, 48, 0, 8, 13; views 3-7, 16-21 and 36-39 are never tested).
+Few-shot DTU protocols: reconstruction sets follow SparseNeuS (set0 = 23, 24, 33; set1 = 42, 43, 44);
+novel view synthesis follows RegNeRF / pixelNeRF (training views are the first 3, 6 or 9 of 25, 22, 28,
+40, 44, 48, 0, 8, 13; views 3-7, 16-21 and 36-39 are never tested).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def _parse_int_list(text: str) -> list[int]:
         ) from error
 
 
-def _as_index(view) -> int:
+def _as_index(view: object) -> int:
     if isinstance(view, bool):
         raise TypeError("a bool is not a view index")
     return operator.index(view)

@@ -18,6 +18,7 @@ import io
 import json
 import math
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -452,7 +453,12 @@ class DistanceGrid:
 
     @classmethod
     def build(
-        cls, sdf, bounds_min: Vec3, bounds_max: Vec3, spacing: float, chunk: int = 262144
+        cls,
+        sdf: Callable[[torch.Tensor], torch.Tensor],
+        bounds_min: Vec3,
+        bounds_max: Vec3,
+        spacing: float,
+        chunk: int = 262144,
     ) -> DistanceGrid:
         lo = np.asarray(bounds_min, dtype=np.float64)
         counts = np.ceil((np.asarray(bounds_max, dtype=np.float64) - lo) / spacing).astype(int) + 1
@@ -492,7 +498,9 @@ def grid_nodes(origin: Vec3, spacing: float, counts: tuple[int, int, int]) -> to
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3).float()
 
 
-def ray_box(origins: torch.Tensor, directions: torch.Tensor, lo: Vec3, hi: Vec3):
+def ray_box(
+    origins: torch.Tensor, directions: torch.Tensor, lo: Vec3, hi: Vec3
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Slab intersection of rays (R, 3) with an axis-aligned box. Returns t_near, t_far (R,) and hits (R,)."""
     inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
     t0 = (origins.new_tensor(lo) - origins) * inv
@@ -544,7 +552,7 @@ def sphere_trace(
     return t, hit
 
 
-def sdf_normals(sdf, points: torch.Tensor) -> torch.Tensor:
+def sdf_normals(sdf: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor) -> torch.Tensor:
     """Unit normals (P, 3) from the exact (autograd) gradient of ``sdf`` at points (P, 3), in float64."""
     with torch.enable_grad():
         query = points.detach().double().requires_grad_(True)

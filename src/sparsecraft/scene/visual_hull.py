@@ -11,14 +11,21 @@ import torch
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid, rays_from_pixels
 
 
-def voxel_centres(resolution: int, radius: float = 1.0, dtype=torch.float64, device=None) -> torch.Tensor:
+def voxel_centres(
+    resolution: int,
+    radius: float = 1.0,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
     """Voxel centres (R, R, R, 3), indexed [ix, iy, iz]."""
     voxel = 2.0 * radius / resolution
     ticks = -radius + (torch.arange(resolution, dtype=dtype, device=device) + 0.5) * voxel
     return torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), dim=-1)
 
 
-def _to_pixels(points: torch.Tensor, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor):
+def _to_pixels(
+    points: torch.Tensor, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Project points (P, 3) into one camera (intrinsics (3, 3), scene_to_camera (4, 4)).
 
     Returns pixels (P, 2) and depth (P,). A plain matmul: much faster than a batched one for one view.
@@ -96,7 +103,7 @@ def surface_voxels(occupancy: torch.Tensor) -> torch.Tensor:
     return (occupancy & ~interior).nonzero()
 
 
-def _expand_boxes(low: torch.Tensor, size: torch.Tensor):
+def _expand_boxes(low: torch.Tensor, size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Enumerate the pixels of V integer boxes. low, size: (V, 2) (x, y) int64, size >= 0.
 
     Returns box index (M,) and pixel (x, y) (M, 2) of every pixel of every box.
