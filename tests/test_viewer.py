@@ -171,3 +171,39 @@ def test_viewer_true_serves_while_the_run_trains(tmp_path):
     assert process.returncode == 0, output[-3000:]
     assert served == 200, output[-3000:]
     assert f"viewer: http://127.0.0.1:{port}" in (run_dir / "run.log").read_text()
+
+
+def test_deferred_renders_wait_for_the_training_loop_and_layers_toggle():
+    from types import SimpleNamespace
+
+    from sparsecraft.export.mesh import Mesh
+    from sparsecraft.view import RunViewer
+
+    calls = []
+
+    def render_fn(intrinsics, scene_to_camera, height, width):
+        calls.append((height, width))
+        return torch.full((height, width, 3), 0.5)
+
+    viewer = RunViewer("127.0.0.1", free_port(), 40, render_fn, deferred=True)
+    try:
+        client = SimpleNamespace(
+            camera=SimpleNamespace(fov=0.8, aspect=1.5, wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -3.0))
+        )
+        viewer.request_render(client)
+        viewer.request_render(client)  # one request waits at a time
+        assert calls == [] and viewer.pending.qsize() == 1
+        viewer.serve_pending()
+        assert calls == [(40, 60)] and viewer.renders == 1 and viewer.last_camera[2:] == (40, 60)
+        viewer.serve_pending()  # nothing queued: nothing rendered
+        assert len(calls) == 1
+        # A hidden layer stays hidden when a new mesh arrives.
+        triangle = Mesh(np.eye(3, dtype=np.float32), np.array([[0, 1, 2]]))
+        viewer.show_mesh(triangle)
+        viewer.layer_toggles["mesh"].value = False
+        viewer._show_layer("mesh")
+        assert viewer.mesh.visible is False
+        viewer.show_mesh(triangle)
+        assert viewer.mesh.visible is False and viewer.mesh_faces == 1
+    finally:
+        viewer.close()

@@ -110,6 +110,8 @@ class RunViewer:
         self.mesh = None
         self.mesh_faces = 0
         self.renders = 0
+        # The camera of the last render: a live run renders it again after each validation.
+        self.last_camera: tuple[torch.Tensor, torch.Tensor, int, int] | None = None
         self.home_position: np.ndarray | None = None
         self.server.gui.configure_theme(titlebar_content=None, control_width="medium")
         self.status = self.server.gui.add_markdown(f"**{title}**")
@@ -246,6 +248,7 @@ class RunViewer:
             start = time.perf_counter()
             image = to_uint8(self.render_fn(intrinsics, scene_to_camera, height, width))
             self.renders += 1
+            self.last_camera = (intrinsics, scene_to_camera, height, width)
         if self.render_image is not None:
             self.render_image.image = image
         self.show_status(f"rendered {width}x{height} in {time.perf_counter() - start:.1f} s")

@@ -13,8 +13,9 @@ log = logging.getLogger(__name__)
 
 class LiveViewer(L.Callback):
     """Serves the cameras and cues from the start of training; the loss curve every
-    ``loss_every_n_steps``; a ``mesh_resolution``^3 mesh after each validation; renders from the
-    browser's camera between training steps (the training loop owns the model, so requests queue)."""
+    ``loss_every_n_steps``; after each validation a ``mesh_resolution``^3 mesh and the last render's
+    camera rendered again; renders from the browser's camera between training steps (the training loop
+    owns the model, so requests queue)."""
 
     def __init__(
         self,
@@ -71,6 +72,8 @@ class LiveViewer(L.Callback):
 
         mesh = export_model_mesh(pl_module.model, self.mesh_resolution, None, pl_module.device)
         self.viewer.show_mesh(mesh)
+        if self.viewer.last_camera is not None:
+            self.viewer.render(*self.viewer.last_camera)
 
     def on_fit_end(self, trainer, pl_module) -> None:
         if self.viewer is not None:
