@@ -354,6 +354,7 @@ def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_pat
     from PIL import Image
 
     from sparsecraft.prepare import main
+    from sparsecraft.scene.cameras import camera_centres
     from sparsecraft.scene.colmap import load_colmap
     from sparsecraft.scene.synthetic import make_synthetic_scene
 
@@ -370,8 +371,8 @@ def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_pat
     recovered = load_colmap(tmp_path / "scene")
     assert recovered.names == truth.names
     # SfM fixes no gauge: compare after the least-squares similarity of the camera centres.
-    estimated = camera_centres_world(recovered)
-    expected = camera_centres_world(truth)
+    estimated = camera_centres(recovered.world_to_camera)
+    expected = camera_centres(truth.world_to_camera)
     aligned, rotation = align_similarity(estimated, expected)
     spread = (expected - expected.mean(0)).norm(dim=-1).mean()
     assert (aligned - expected).norm(dim=-1).max() < 0.02 * spread
@@ -382,11 +383,6 @@ def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_pat
     focal_ratio = recovered.intrinsics[:, 0, 0] / truth.intrinsics[:, 0, 0]
     assert (focal_ratio - 1).abs().max() < 0.03
     assert main([f"images={tmp_path / 'nothing'}", f"out={tmp_path / 'x'}"]) == 2
-
-
-def camera_centres_world(scene) -> torch.Tensor:
-    rotation, translation = scene.world_to_camera[:, :3, :3], scene.world_to_camera[:, :3, 3]
-    return -(rotation.transpose(1, 2) @ translation[..., None])[..., 0]
 
 
 def align_similarity(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -130,6 +130,31 @@ class SparseCraftModel(nn.Module):
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified)
         return render_rays(origins, directions, generator=generator, **kwargs)
 
+    def render_camera(
+        self,
+        intrinsics: torch.Tensor,
+        scene_to_camera: torch.Tensor,
+        height: int,
+        width: int,
+        *,
+        cos_anneal_ratio: float,
+        background_color: torch.Tensor,
+        between_chunks: Callable[[], None] | None = None,
+    ) -> dict:
+        """Evaluation render of a whole pinhole view: intrinsics (3, 3), OpenCV scene_to_camera (4, 4);
+        outputs as ``render_image``, (H, W, ...) on ``background_color``'s device."""
+        from sparsecraft.scene.cameras import image_rays
+
+        origins, directions = image_rays(intrinsics, scene_to_camera, height, width)
+        device = background_color.device
+        return self.render_image(
+            origins.to(device),
+            directions.to(device),
+            cos_anneal_ratio=cos_anneal_ratio,
+            background_color=background_color,
+            between_chunks=between_chunks,
+        )
+
     @torch.no_grad()
     def render_image(
         self,

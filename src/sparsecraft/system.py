@@ -289,14 +289,11 @@ class SparseCraftSystem(L.LightningModule):
     def render_view(self, scene: Scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
         """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, with
         the datamodule's evaluation target as ``gt``."""
-        from sparsecraft.scene.cameras import image_rays
-
-        origins, directions = image_rays(
-            scene.intrinsics[index], scene.scene_to_camera[index], scene.height, scene.width
-        )
-        out = self.model.render_image(
-            origins.to(self.device),
-            directions.to(self.device),
+        out = self.model.render_camera(
+            scene.intrinsics[index],
+            scene.scene_to_camera[index],
+            scene.height,
+            scene.width,
             cos_anneal_ratio=self.current_cos_anneal_ratio(),
             background_color=torch.full((3,), background, device=self.device),
             between_chunks=self.stop_on_sigterm,

@@ -23,6 +23,7 @@ import torch
 
 from sparsecraft.errors import CheckpointError, SparseCraftError
 from sparsecraft.scene.cameras import intrinsics_from_fov, invert_rigid, vertical_fov
+from sparsecraft.scene.io import to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -34,12 +35,6 @@ TRAIN_COLOUR = (230, 80, 40)
 TEST_COLOUR = (60, 120, 230)
 HOME_DISTANCE_FACTOR = 1.3
 HOME_AZIMUTH_DEG = 70.0
-
-
-def to_uint8(image: torch.Tensor | np.ndarray) -> np.ndarray:
-    """(H, W, 3) float in [0, 1] -> uint8."""
-    array = image.detach().cpu().numpy() if torch.is_tensor(image) else np.asarray(image)
-    return (np.clip(array, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def camera_pose(scene_to_camera: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -284,13 +279,13 @@ def loss_curve(tb_dir: Path, tag: str = "train/loss") -> tuple[np.ndarray, np.nd
 
 def model_renderer(model, cos_anneal_ratio: Callable[[], float], device) -> RenderFn:
     """A ``RenderFn`` for a SparseCraftModel on ``device`` (black background, like the test renders)."""
-    from sparsecraft.scene.cameras import image_rays
 
     def render(intrinsics, scene_to_camera, height, width):
-        origins, directions = image_rays(intrinsics, scene_to_camera, height, width)
-        out = model.render_image(
-            origins.to(device),
-            directions.to(device),
+        out = model.render_camera(
+            intrinsics,
+            scene_to_camera,
+            height,
+            width,
             cos_anneal_ratio=cos_anneal_ratio(),
             background_color=torch.zeros(3, device=device),
         )
