@@ -454,6 +454,12 @@ def main(argv: list[str]) -> int:
         parts += ["", "## Evaluation", ""]
         parts.append(table(results["eval"], ["what", "before_s", "now_s", "speed_up", "note"]))
     markdown = "\n".join(parts) + "\n"
+    import memory_estimate  # experiments/, the script's folder
+
+    previous = (RESULTS / "speed.md").read_text() if (RESULTS / "speed.md").exists() else ""
+    kept = memory_estimate.section_of(previous)  # written by memory_estimate.py: kept as it is
+    if kept:
+        markdown = memory_estimate.replace_section(markdown, kept)
     atomic_write_text(RESULTS / "speed.md", markdown)
     print(markdown)
     return 0

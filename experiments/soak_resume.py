@@ -7,7 +7,8 @@ command, against the same run left alone.
 Both runs are the demo at a reduced size (80x60 images, 300 steps, a checkpoint every 10 steps). A kill
 lands at a uniformly random moment between 2 s and 12 s after a start (startup, stereo, training, mesh
 export or testing), SIGKILL to the whole process group. After the last kill the run is resumed until it
-finishes. The table compares the final step and metrics.json with the uninterrupted run's.
+finishes. The table compares the final step and metrics.json with the uninterrupted run's, and, for the
+scale of noise, with the same run at another seed (``seed=43``).
 
 Results: ``experiments/results/faults.md`` and ``faults.json``; runs under ``outputs/benchmarks/faults/``.
 """
@@ -19,6 +20,7 @@ import json
 import os
 import platform
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -44,12 +46,13 @@ OVERRIDES = [
 COMPARED = ("global_step", "test/psnr", "test/ssim", "mesh/overall", "mesh/fscore_0.01")
 
 
-def command(run_dir: Path, resume: bool) -> list[str]:
+def command(run_dir: Path, resume: bool, *extra: str) -> list[str]:
     return [
         sys.executable,
         "-m",
         "sparsecraft.run",
         *OVERRIDES,
+        *extra,
         f"hydra.run.dir={run_dir}",
         f"resume={'true' if resume else 'false'}",
     ]
@@ -83,12 +86,20 @@ def main(argv: list[str]) -> int:
     rng = random.Random(args.seed)
 
     reference_dir, soak_dir = RUNS / "uninterrupted", RUNS / "killed"
+    shutil.rmtree(RUNS, ignore_errors=True)  # a folder left by an earlier soak would be resumed
     started = time.time()
     reference = subprocess.run(command(reference_dir, resume=False), cwd=ROOT, capture_output=True, text=True)
     if reference.returncode != 0:
         print(reference.stderr[-3000:], file=sys.stderr)
         return 1
     reference_seconds = time.time() - started
+    other_seed_dir = RUNS / "other_seed"
+    other = subprocess.run(
+        command(other_seed_dir, False, "seed=43"), cwd=ROOT, capture_output=True, text=True
+    )
+    if other.returncode != 0:
+        print(other.stderr[-3000:], file=sys.stderr)
+        return 1
 
     kills = []
     for index in range(args.kills):
@@ -109,8 +120,15 @@ def main(argv: list[str]) -> int:
 
     expected = json.loads((reference_dir / "metrics.json").read_text())
     got = json.loads((soak_dir / "metrics.json").read_text())
+    other_seed = json.loads((other_seed_dir / "metrics.json").read_text())
     rows = [
-        {"metric": key, "uninterrupted": expected.get(key), "killed_and_resumed": got.get(key)}
+        {
+            "metric": key,
+            "uninterrupted": expected.get(key),
+            "killed_and_resumed": got.get(key),
+            "difference": got.get(key) - expected.get(key),
+            "other_seed_difference": other_seed.get(key) - expected.get(key),
+        }
         for key in COMPARED
     ]
     machine = {"platform": platform.platform(), "cpus": os.cpu_count()}
@@ -130,11 +148,14 @@ def main(argv: list[str]) -> int:
         f"{len(kills)} SIGKILLs at random moments (2-12 s after each start), each followed by the same "
         "command; then one last resume to the end.",
         "",
-        "| metric | uninterrupted | killed and resumed |",
-        "|---|---|---|",
+        "| metric | uninterrupted | killed and resumed | difference | seed 43 minus uninterrupted |",
+        "|---|---|---|---|---|",
     ]
     for row in rows:
-        lines.append(f"| {row['metric']} | {row['uninterrupted']} | {row['killed_and_resumed']} |")
+        lines.append(
+            f"| {row['metric']} | {row['uninterrupted']:.6g} | {row['killed_and_resumed']:.6g} | "
+            f"{row['difference']:.3g} | {row['other_seed_difference']:.3g} |"
+        )
     lines += ["", "| kill | after s | run had finished | checkpoint step |", "|---|---|---|---|"]
     for kill in kills:
         lines.append(

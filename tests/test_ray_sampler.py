@@ -17,11 +17,11 @@ def test_masked_rays_carry_the_mask_and_the_background_colour():
         images, intrinsics, extrinsics, masks=masks, use_masks=True, mask_background=1.0
     )
     batch = sampler.sample(4096, generator=torch.Generator().manual_seed(1))
-    inside = batch["mask"] > 0.5
+    inside = batch.mask > 0.5
     assert 0 < inside.float().mean() < 1
-    assert torch.all(batch["rgb"][~inside] == 1.0)
-    assert torch.all(batch["rgb"][inside] < 1.0)
+    assert torch.all(batch.rgb[~inside] == 1.0)
+    assert torch.all(batch.rgb[inside] < 1.0)
 
     unmasked = TrainRaySampler(images, intrinsics, extrinsics, masks=masks, use_masks=False)
     plain = unmasked.sample(64, generator=torch.Generator().manual_seed(1))
-    assert "mask" not in plain
+    assert plain.mask is None

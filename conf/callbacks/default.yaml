@@ -31,6 +31,9 @@ checkpoint:
   dirpath: ${paths.output_dir}/checkpoints
   save_last: true
   save_top_k: 0
+  # resume=false overwrites last.ckpt: with Lightning's counter it would train into last-v1.ckpt, and
+  # the next resume would start from the old last.ckpt.
+  enable_version_counter: false
   every_n_train_steps: 200
 mesh_export:
   _target_: sparsecraft.callbacks.MeshExport
@@ -55,10 +58,12 @@ lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
 progress_bar:
-  _target_: lightning.pytorch.callbacks.RichProgressBar
-  # Redraws per second. Lightning's default of 100 redraws the bar after every step, which took 14% of
+  _target_: sparsecraft.callbacks.ProgressBar
+  # Steps between redraws. Lightning's default of 1 redraws the bar after every step, which took 14% of
   # the demo's training time on 2 cores.
   refresh_rate: 4
+  # Steps between reads of the logged metrics (each read is a host sync per metric on CUDA).
+  metrics_every_n_steps: ${trainer.log_every_n_steps}
 viewer:
   # Used when viewer=true: the browser viewer of sparsecraft.view, serving while the run trains.
   _target_: sparsecraft.callbacks.LiveViewer

@@ -9,3 +9,7 @@ job:
   config:
     override_dirname:
       exclude_keys: [experiment, resume, fit, test, export_mesh, hydra.verbose, trainer, logger, evaluation.dtu_eval_dir, evaluation.ray_backend, evaluation.face_test]
+# The run folder is made before Hydra writes there, so that one that cannot be written is one line.
+callbacks:
+  run_folder:
+    _target_: sparsecraft.config.RunFolderCheck

@@ -8,7 +8,10 @@ num_samples_per_ray: 1024
 background_samples: 64
 background_far: 10.0
 variance_init: 0.3
+# Evaluation renders: rays marched at once, and the most samples one call of the fields shades (7 SDF
+# points each with finite differences): the second bounds the memory, whatever the samples per ray.
 eval_chunk: 8192
+eval_max_samples: 262144
 # Evaluation renders (validation, test views) stop a ray once its transmittance is below this: a pixel
 # changes by at most this much, the samples behind the surface are never shaded. null: shade all.
 eval_termination: 1.0e-4
@@ -23,7 +26,13 @@ sdf_field:
   log2_hashmap_size: 19
   base_resolution: 4
   finest_resolution: 2048
+  # auto: tcnn on CUDA when tinycudann imports, else the fused encoder, else torch; the run records the
+  # backend it resolved in its config.yaml, and a checkpoint loads into any of them.
   backend: auto
+  # tcnn only: the SDF's normals are finite differences of the features over ~1e-3, so its grid stays in
+  # float32 (tcnn's default half would put its rounding into the eikonal loss). Keep
+  # trainer.precision=32-true for the same reason.
+  tcnn_dtype: float32
   hidden_dim: 64
   n_hidden_layers: 1
   feature_dim: 13
@@ -50,6 +59,8 @@ background_field:
   base_resolution: 4
   finest_resolution: 64
   backend: auto
+  # tcnn only: null is tcnn's default (half on most GPUs); nothing differentiates these features.
+  tcnn_dtype: null
   density_hidden_dim: 64
 occupancy_grid:
   _target_: sparsecraft.render.occupancy.OccupancyGrid

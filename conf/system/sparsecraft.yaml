@@ -12,6 +12,9 @@ random_background: true
 # A step whose loss or gradient is NaN/inf is skipped; this many in a row stop the run (last good
 # checkpoint kept; a non-finite checkpoint is never written).
 max_nonfinite_steps: 20
+# Every random draw of a training step comes from a generator seeded by (seed, step): a run resumed from
+# a checkpoint makes the same draws as one never stopped.
+seed: ${seed}
 losses:
   _target_: sparsecraft.system.LossWeights
   rgb: {_target_: sparsecraft.schedules.ConstantSchedule, value: 1.0}

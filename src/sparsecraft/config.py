@@ -8,6 +8,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
 if TYPE_CHECKING:
@@ -223,3 +224,82 @@ def check_values(cfg: DictConfig, reference: DictConfig) -> None:
             isinstance(value, bool) or not isinstance(value, int | float)
         ):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
+
+
+# ------------------------------------------------------------------------ Hydra's errors, in one line
+def hydra_error_message(error: Exception) -> str:
+    """One line for an error Hydra raises before the run (a Hydra ``CompactHydraException``): the key or
+    group choice it names, with the closest known names, instead of Hydra's multi-line report."""
+    from difflib import get_close_matches
+
+    from hydra.errors import MissingConfigException, OverrideParseException
+
+    if isinstance(error, MissingConfigException) and error.missing_cfg_file:
+        group, _, choice = error.missing_cfg_file.rpartition("/")
+        options = list(error.options or [])
+        near = get_close_matches(choice, options, n=1)
+        hint = f"did you mean {group}={near[0]}? " if near else ""
+        return f"{group}={choice}: no such option; {hint}options: {', '.join(options)}"
+    if isinstance(error, OverrideParseException):
+        reason = error.message.splitlines()[0] if error.message else "cannot be parsed"
+        return f"cannot parse the override {error.override!r}: {reason}"
+    cause = error.__cause__
+    full_key = getattr(cause, "full_key", None)  # the first part of the override's key that is unknown
+    parent = getattr(cause, "parent_node", None)
+    overridden = re.match(r"Could not override '([^']+)'", str(error))
+    if full_key and overridden and OmegaConf.is_dict(parent):
+        prefix = full_key.rpartition(".")[0]
+        near = get_close_matches(str(getattr(cause, "key", "")), [str(key) for key in parent], n=1)
+        hint = f"; did you mean {prefix + '.' if prefix else ''}{near[0]}?" if near else ""
+        key = overridden.group(1)
+        return f"{key}: no such config key{hint} (+{key}=... adds a new one)"
+    return " ".join(f"{error} {cause or ''}".split())
+
+
+def make_run_folder(folder: Path) -> None:
+    """Create the run's output folder and check that it can be written: OutputError naming it when not
+    (a read-only disk or parent, another user's folder), before Hydra writes its logs there."""
+    import os
+
+    from sparsecraft.errors import OutputError
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        blocked = Path(error.filename).parent if error.filename else folder.parent  # the folder refusing
+        raise OutputError(
+            f"cannot create the run folder {folder}: {error.strerror or error}; make {blocked} writable "
+            "or choose another hydra.run.dir"
+        ) from error
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(
+            f"cannot write in the run folder {folder}: Permission denied; make it writable or choose "
+            "another hydra.run.dir"
+        )
+
+
+class RunFolderCheck(Callback):
+    """A Hydra callback (conf/hydra/default.yaml): the run folder is made and checked before Hydra
+    makes it and opens its log there, where a failure would be Hydra's traceback."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self.check(config, "hydra.run.dir")
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self.check(config, "hydra.sweep.dir")
+
+    @staticmethod
+    def check(config: DictConfig, key: str) -> None:
+        import sys
+
+        from hydra.core.hydra_config import HydraConfig
+
+        from sparsecraft.errors import OutputError, error_line
+
+        HydraConfig.instance().set_config(config)  # the folder's name interpolates ${hydra:...}
+        try:
+            make_run_folder(Path(OmegaConf.select(config, key)))
+        except OutputError as error:
+            # Hydra turns a callback's exception into a warning and goes on to fail: exit here instead.
+            print(error_line(error), file=sys.stderr)
+            raise SystemExit(2) from error

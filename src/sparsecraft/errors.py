@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 
+def error_line(error: object) -> str:
+    """The one line an entry point prints for an error before it exits."""
+    return f"sparsecraft: error: {error}".replace("\n", " ")
+
+
 class SparseCraftError(Exception):
     """Base class: every error the package raises on purpose derives from it."""
 
@@ -25,6 +30,10 @@ class MVSError(SparseCraftError):
 
 class ConfigError(SparseCraftError):
     """A configuration key is missing, misspelled or has an invalid value."""
+
+
+class OutputError(SparseCraftError):
+    """An output file or folder cannot be written (no space left on the device, no permission)."""
 
 
 class CheckpointError(SparseCraftError):

@@ -40,6 +40,7 @@ class SparseCraftModel(nn.Module):
         eval_chunk: int = 8192,
         occupancy_skips_interior: bool = True,
         eval_termination: float | None = 1e-4,
+        eval_max_samples: int = 1 << 18,
     ) -> None:
         super().__init__()
         self.sdf_field = sdf_field
@@ -55,6 +56,7 @@ class SparseCraftModel(nn.Module):
         self.background_far = background_far
         self.eval_chunk = eval_chunk
         self.eval_termination = eval_termination
+        self.eval_max_samples = eval_max_samples
         self.occupancy_skips_interior = occupancy_skips_interior
         # inv_s = exp(10 v), learned (method.md s1.3).
         self.variance = nn.Parameter(torch.tensor(float(variance_init)))
@@ -173,7 +175,10 @@ class SparseCraftModel(nn.Module):
             origins.reshape(-1, 3),
             directions.reshape(-1, 3),
             chunk=self.eval_chunk,
-            termination_threshold=self.eval_termination,
+            # Threshold 0 (no early termination) still shades in waves: max_shaded_samples bounds the
+            # memory of every call of the fields, whatever the rays' sample counts.
+            termination_threshold=self.eval_termination or 0.0,
+            max_shaded_samples=self.eval_max_samples,
             between_chunks=between_chunks,
             **kwargs,
         )

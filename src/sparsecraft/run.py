@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,10 +19,17 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sparsecraft.config import CONFIG_DIR, apply_overlays, check_values, plain_group_choices
-from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, SparseCraftError
+from sparsecraft.config import (
+    CONFIG_DIR,
+    apply_overlays,
+    check_values,
+    hydra_error_message,
+    plain_group_choices,
+)
+from sparsecraft.devices import HASH_GRID_FIELDS, configure_matmul_precision, resolve_for_device, run_device
+from sparsecraft.errors import CheckpointError, ConfigError, Interrupted, SparseCraftError, error_line
 from sparsecraft.progress import STAGES, RunProgress
-from sparsecraft.scene.io import atomic_write_text
+from sparsecraft.scene.io import atomic_write_text, stale_temporaries
 from sparsecraft.threads import cpu_threads
 
 if TYPE_CHECKING:
@@ -39,6 +47,35 @@ def write_json_atomic(path: Path, payload: dict) -> None:
     atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
 
+def model_identity(model: dict) -> dict:
+    """The model config without what a checkpoint does not depend on: the hash grids' backends and
+    tcnn precision (every backend loads the others' tables) and the device hint."""
+    identity = dict(model)
+    for name in HASH_GRID_FIELDS:
+        if isinstance(identity.get(name), dict):
+            identity[name] = {
+                key: value
+                for key, value in identity[name].items()
+                if key not in ("backend", "tcnn_dtype", "device")
+            }
+    return identity
+
+
+def hash_grid_backends(model: dict) -> dict[str, str]:
+    """{field name: its hash grid backend} of a model config (a plain dict)."""
+    return {
+        name: model[name].get("backend") for name in HASH_GRID_FIELDS if isinstance(model.get(name), dict)
+    }
+
+
+def remove_stale_temporaries(output_dir: Path) -> None:
+    """Delete the half-written files of an earlier run of this folder that was killed while writing
+    (never a finished output; a checkpoint's is as large as the checkpoint)."""
+    for stale in stale_temporaries(output_dir):
+        log.info("removing %s, left by a run killed while writing it", stale)
+        stale.unlink(missing_ok=True)
+
+
 def check_resumable(output_dir: Path, resolved: dict) -> None:
     """A run folder's checkpoint can only resume the same model: refuse, naming the differing keys,
     when ``config.yaml`` there describes another one."""
@@ -46,11 +83,21 @@ def check_resumable(output_dir: Path, resolved: dict) -> None:
     if not saved_file.exists():
         return
     saved = OmegaConf.to_container(OmegaConf.load(saved_file), resolve=False)
+    model = resolved.get("model", {})
+    saved_identity, identity = model_identity(saved.get("model", {})), model_identity(model)
     differing = sorted(
         f"model.{key}"
-        for key in set(saved.get("model", {})) | set(resolved.get("model", {}))
-        if saved.get("model", {}).get(key) != resolved.get("model", {}).get(key)
+        for key in set(saved_identity) | set(identity)
+        if saved_identity.get(key) != identity.get(key)
     )
+    saved_backends, backends = hash_grid_backends(saved.get("model", {})), hash_grid_backends(model)
+    moved = [
+        f"model.{name}.backend {backend} -> {backends[name]}"
+        for name, backend in saved_backends.items()
+        if name in backends and backends[name] != backend
+    ]
+    if moved and not differing:
+        log.warning("resuming on another hash grid backend (%s): the tables are converted", ", ".join(moved))
     if differing:
         raise CheckpointError(
             f"{output_dir / 'checkpoints' / 'last.ckpt'} was trained with another model config "
@@ -252,7 +299,12 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
 
     output_dir = Path(hydra_config.runtime.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(output_dir)
     last = output_dir / "checkpoints" / "last.ckpt"
+    device = run_device(cfg.trainer.get("accelerator", "auto"))
+    for note in resolve_for_device(cfg, device):
+        log.info(note)
+    configure_matmul_precision(device)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     if cfg.resume and last.exists():
         check_resumable(output_dir, resolved)
@@ -320,14 +372,14 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")
-def main(cfg: DictConfig) -> float | None:
+def hydra_main(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
     try:
         metrics = train(cfg)
     except SparseCraftError as error:
-        message = f"sparsecraft: error: {error}".replace("\n", " ")
+        message = error_line(error)
         print(message, file=sys.stderr)
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             # One failed job of a sweep is recorded in its folder; the other jobs still run.
@@ -336,6 +388,28 @@ def main(cfg: DictConfig) -> float | None:
             return None
         sys.exit(getattr(error, "exit_code", 2))
     return metrics.get("test/psnr")
+
+
+def main() -> None:
+    """The command. A misspelt key or group choice ends like the run's own errors, with one line and
+    exit status 2, where Hydra would print several lines and exit 1 (a run folder that cannot be
+    written ends so in ``config.RunFolderCheck``)."""
+    from hydra.errors import CompactHydraException
+
+    asked = os.environ.get("HYDRA_FULL_ERROR")
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra then raises its errors instead of printing them
+    try:
+        hydra_main()
+    except CompactHydraException as error:
+        if asked == "1":  # the user asked for Hydra's full report
+            raise
+        print(error_line(hydra_error_message(error)), file=sys.stderr)
+        sys.exit(2)
+    finally:
+        if asked is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = asked
 
 
 if __name__ == "__main__":

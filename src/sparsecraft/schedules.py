@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 from sparsecraft.fields.hash_grid import per_level_scale_from_resolutions as per_level_scale
 from sparsecraft.fields.hash_grid import (
@@ -15,9 +16,16 @@ __all__ = [
     "ConstantThenExponentialLR",
     "LinearSchedule",
     "ProgressiveLevels",
+    "WeightSchedule",
     "per_level_scale",
     "progressive_fd_eps",
 ]
+
+
+class WeightSchedule(Protocol):
+    """A loss weight as a function of the training step (ConstantSchedule, LinearSchedule)."""
+
+    def __call__(self, step: int) -> float: ...
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,13 @@ from sparsecraft.eval.image_metrics import psnr as psnr_metric
 from sparsecraft.model import SparseCraftModel
 from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
 from sparsecraft.render.renderer import next_train_ray_count
-from sparsecraft.schedules import ConstantSchedule, ConstantThenExponentialLR, WarmupThenExponentialLR
+from sparsecraft.render.rng import TRAINING_STREAM, random_uniform, step_generator
+from sparsecraft.schedules import (
+    ConstantSchedule,
+    ConstantThenExponentialLR,
+    WarmupThenExponentialLR,
+    WeightSchedule,
+)
 
 if TYPE_CHECKING:
     from lightning.pytorch.utilities.types import STEP_OUTPUT
@@ -36,15 +42,15 @@ def _zero() -> ConstantSchedule:
 class LossWeights:
     """A weight schedule per loss term; a term whose weight is 0 at a step is not computed."""
 
-    rgb: object = field(default_factory=lambda: ConstantSchedule(1.0))
-    eikonal: object = field(default_factory=lambda: ConstantSchedule(0.1))
-    specular: object = field(default_factory=_zero)
-    taylor_q: object = field(default_factory=_zero)
-    taylor_p: object = field(default_factory=_zero)
-    mvs_colour: object = field(default_factory=_zero)
-    sdf_zero: object = field(default_factory=_zero)
-    normal: object = field(default_factory=_zero)
-    mask: object = field(default_factory=_zero)
+    rgb: WeightSchedule = field(default_factory=lambda: ConstantSchedule(1.0))
+    eikonal: WeightSchedule = field(default_factory=lambda: ConstantSchedule(0.1))
+    specular: WeightSchedule = field(default_factory=_zero)
+    taylor_q: WeightSchedule = field(default_factory=_zero)
+    taylor_p: WeightSchedule = field(default_factory=_zero)
+    mvs_colour: WeightSchedule = field(default_factory=_zero)
+    sdf_zero: WeightSchedule = field(default_factory=_zero)
+    normal: WeightSchedule = field(default_factory=_zero)
+    mask: WeightSchedule = field(default_factory=_zero)
 
     def at(self, step: int) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)(step)) for f in fields(self)}
@@ -83,6 +89,29 @@ def all_finite(tensors: list[torch.Tensor]) -> bool:
     return bool(torch.stack(torch._foreach_norm(tensors)).isfinite().all())
 
 
+def reshape_optimizer_state(optimizer_state: dict[str, Any], parameters: list[torch.Tensor]) -> None:
+    """Give each saved per-parameter state tensor (Adam's moments) its parameter's shape where only the
+    layout differs: a hash table saved flat by tcnn and resumed as the torch grid's (N, F), or back.
+
+    optimizer_state: a torch optimiser ``state_dict()`` (modified in place); parameters: the optimiser's
+    parameters in the order of its groups.
+    """
+    for index, state in optimizer_state.get("state", {}).items():
+        if not isinstance(index, int) or index >= len(parameters):
+            continue
+        parameter = parameters[index]
+        for key, value in state.items():
+            relaid = torch.is_tensor(value) and value.dim() > 0 and value.shape != parameter.shape
+            if relaid and value.numel() == parameter.numel():
+                state[key] = value.reshape(parameter.shape)
+
+
+def _refresh_num_rays(module: SparseCraftSystem, incompatible_keys: object) -> None:
+    """Keep the Python ray count in step with a loaded ``train_num_rays`` buffer."""
+    del incompatible_keys
+    module.num_rays = int(module.train_num_rays)
+
+
 class SparseCraftSystem(L.LightningModule):
     def __init__(
         self,
@@ -97,6 +126,7 @@ class SparseCraftSystem(L.LightningModule):
         cos_anneal_steps: int | None = None,
         random_background: bool = True,
         max_nonfinite_steps: int = 20,
+        seed: int = 0,
     ) -> None:
         super().__init__()
         if taylor_form not in TAYLOR_FORMS:
@@ -111,13 +141,20 @@ class SparseCraftSystem(L.LightningModule):
         self.taylor_pairs = taylor_pairs
         self.cos_anneal_steps = cos_anneal_steps
         self.random_background = random_background
+        # Every draw of a training step comes from step_generator(seed, step): resumes are exact.
+        self.seed = int(seed)
         # A step whose loss or gradient is non-finite is skipped; this many in a row stop the run.
         self.max_nonfinite_steps = max_nonfinite_steps
         self.nonfinite_streak = 0
         self.nonfinite_since = 0
         self.skipped_steps = 0
-        # Checkpointed so that a resumed run continues with the same ray count.
+        # Checkpointed so that a resumed run continues with the same ray count; ``num_rays`` is its
+        # Python copy, read every step without a host sync.
         self.register_buffer("train_num_rays", torch.tensor(rays.initial_rays, dtype=torch.long))
+        self.num_rays = int(rays.initial_rays)
+        self.register_load_state_dict_post_hook(_refresh_num_rays)
+        # The weighted loss terms of the step in flight, read only when its gradient is non-finite.
+        self.step_terms: dict[str, torch.Tensor] = {}
         self.ray_sampler = None
         self.taylor_pool = None
         self.test_results: list[dict] = []
@@ -150,64 +187,65 @@ class SparseCraftSystem(L.LightningModule):
     def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor | None:
         step = self.global_step
         weights = self.losses.at(step)
-        rays = self.ray_sampler.sample(int(self.train_num_rays))
+        generator = step_generator(self.seed, step, TRAINING_STREAM)
+        rays = self.ray_sampler.sample(self.num_rays, generator)
         if self.random_background:
-            background = torch.rand(3, device=self.device)
+            background = random_uniform((3,), self.device, torch.float32, generator)
         else:
             background = torch.zeros(3, device=self.device)
         out = self.model.render(
-            rays["origins"],
-            rays["directions"],
+            rays.origins,
+            rays.directions,
             cos_anneal_ratio=self.current_cos_anneal_ratio(),
             background_color=background,
             stratified=True,
+            generator=generator,
         )
-        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out["rgb"], rays["rgb"])}
+        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out["rgb"], rays.rgb)}
         if weights["eikonal"] > 0:
             gradients = [out["sample_gradients"]]
             if self.eikonal_uniform_points > 0:
                 radius = self.model.radius
-                points = (torch.rand(self.eikonal_uniform_points, 3, device=self.device) * 2 - 1) * radius
+                unit = random_uniform((self.eikonal_uniform_points, 3), self.device, torch.float32, generator)
+                points = (unit * 2 - 1) * radius
                 gradients.append(self.model.geometry(points)[1])
             terms["eikonal"] = loss_terms.eikonal(torch.cat(gradients))
         if weights["mask"] > 0:
-            if "mask" not in rays:
+            if rays.mask is None:
                 raise ConfigError(
                     "system.losses.mask is > 0 but the training rays carry no mask: set data.use_masks=true "
                     "(with a scene that has masks) or the mask weight to 0"
                 )
-            terms["mask"] = loss_terms.mask_bce(out["opacity"], rays["mask"])
+            terms["mask"] = loss_terms.mask_bce(out["opacity"], rays.mask)
         if weights["specular"] > 0 and out.get("sample_specular") is not None:
             terms["specular"] = loss_terms.specular_regulariser(out["sample_specular"])
         cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")
         if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
-            terms.update(self.cue_losses(weights))
+            terms.update(self.cue_losses(weights, generator))
 
         weighted = {name: weights[name] * value for name, value in terms.items()}
         loss = sum(weighted.values())
-        if not bool(torch.isfinite(loss)):
-            bad = next((name for name, value in weighted.items() if not bool(torch.isfinite(value))), "loss")
-            return self.skip_nonfinite_step(f"loss term {bad!r}")
+        # No finiteness test here (a host sync on CUDA every step): a non-finite loss gives non-finite
+        # gradients, which on_before_optimizer_step catches; it names the term from step_terms.
+        self.step_terms = {name: value.detach() for name, value in weighted.items()}
         self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
         # The other scalars only on the steps the logger writes: each self.log costs ~0.1 ms of Python,
         # a few percent of a CPU step.
         if step % self.trainer.log_every_n_steps == 0:
             for name, value in terms.items():
                 self.log(f"train/{name}", value.detach(), on_step=True)
-            psnr = -10 * torch.log10(((out["rgb"] - rays["rgb"]) ** 2).mean().detach())
+            psnr = -10 * torch.log10(((out["rgb"] - rays.rgb) ** 2).mean().detach())
             self.log("train/psnr", psnr, prog_bar=True)
             self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
-            self.log("train/num_rays", float(self.train_num_rays), on_step=True)
+            self.log("train/num_rays", float(self.num_rays), on_step=True)
             self.log("train/num_samples", float(out["num_samples"]), on_step=True)
-            occupied = float(self.model.occupancy_grid.occupied_fraction())
-            self.log("train/occupied_fraction", occupied, on_step=True)
 
         if self.rays.dynamic:
             # num_samples counts foreground and background samples, like the target.
-            new_rays = next_train_ray_count(
-                int(self.train_num_rays), int(out["num_samples"]), self.target_samples, self.rays.max_rays
+            self.num_rays = next_train_ray_count(
+                self.num_rays, int(out["num_samples"]), self.target_samples, self.rays.max_rays
             )
-            self.train_num_rays.fill_(new_rays)
+            self.train_num_rays.fill_(self.num_rays)
         return loss
 
     def skip_nonfinite_step(self, what: str) -> None:
@@ -246,21 +284,28 @@ class SparseCraftSystem(L.LightningModule):
         for group in optimizer.param_groups:
             for parameter in group["params"]:
                 parameter.grad = None
-        self.skip_nonfinite_step("a gradient")
+        bad = [name for name, value in self.step_terms.items() if not bool(torch.isfinite(value))]
+        self.skip_nonfinite_step(f"loss term {bad[0]!r}" if bad else "a gradient")
 
     def on_train_batch_end(self, outputs: STEP_OUTPUT, batch: torch.Tensor, batch_idx: int) -> None:
+        # Finite gradients keep AdamW's update finite (|update| <= lr), so the parameters are checked on
+        # the logging steps only (a host sync on CUDA); the checkpoint writer checks every state it saves.
+        if self.global_step % self.trainer.log_every_n_steps:
+            return
         if not all_finite([p.detach() for p in self.parameters()]):
             raise NonFiniteError(
                 f"step {self.global_step}: the parameters became non-finite after an optimiser step; "
                 f"{self.last_checkpoint_note()}; lower system.optimizer.lr"
             )
-        if self.skipped_steps and self.global_step % self.trainer.log_every_n_steps == 0:
+        if self.skipped_steps:
             self.log("train/skipped_steps", float(self.skipped_steps), on_step=True)
 
-    def cue_losses(self, weights: dict[str, float]) -> dict[str, torch.Tensor]:
+    def cue_losses(
+        self, weights: dict[str, float], generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """Taylor, MVS-colour and direct-supervision terms on pairs (q, p) drawn from the pool."""
-        pairs = self.taylor_pool.sample(self.taylor_pairs, device=self.device)
-        q, p, normal_p, colour_p = pairs["query"], pairs["point"], pairs["normal"], pairs["colour"]
+        pairs = self.taylor_pool.sample(self.taylor_pairs, device=self.device, generator=generator)
+        q, p, normal_p, colour_p = pairs.query, pairs.point, pairs.normal, pairs.colour
         n = q.shape[0]
         sdf, gradient, feature = self.model.geometry(torch.cat([q, p]))
         sdf_q, sdf_p = sdf[:n], sdf[n:]
@@ -362,7 +407,14 @@ class SparseCraftSystem(L.LightningModule):
         return summary
 
     # -------------------------------------------------------- optimiser
-    def configure_optimizers(self) -> dict[str, Any]:
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Called before the optimiser exists: its parameters, in order, are those of parameter_groups.
+        parameters = [p for group in self.parameter_groups() for p in group["params"]]
+        for optimizer_state in checkpoint.get("optimizer_states", []):
+            reshape_optimizer_state(optimizer_state, parameters)
+
+    def parameter_groups(self) -> list[dict[str, Any]]:
+        """AdamW's parameter groups: one per field and one for the variance, with their lr and decay."""
         settings = self.optimizer_settings
         groups = []
         for name in ("sdf_field", "radiance_field", "background_field"):
@@ -384,6 +436,11 @@ class SparseCraftSystem(L.LightningModule):
                 "name": "variance",
             }
         )
+        return groups
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        settings = self.optimizer_settings
+        groups = self.parameter_groups()
         fused = settings.fused
         if fused is None:
             fused = all(

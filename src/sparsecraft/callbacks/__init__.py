@@ -5,7 +5,7 @@ from __future__ import annotations
 from sparsecraft.callbacks.checkpoint_io import AtomicCheckpointIO
 from sparsecraft.callbacks.mesh_export import MeshExport
 from sparsecraft.callbacks.occupancy import OccupancyUpdate
-from sparsecraft.callbacks.progress import StageProgress
+from sparsecraft.callbacks.progress import ProgressBar, StageProgress
 from sparsecraft.callbacks.progressive import ProgressiveSchedule
 from sparsecraft.callbacks.viewer import LiveViewer
 from sparsecraft.callbacks.visuals import TestRenders, ValidationImages
@@ -15,6 +15,7 @@ __all__ = [
     "LiveViewer",
     "MeshExport",
     "OccupancyUpdate",
+    "ProgressBar",
     "ProgressiveSchedule",
     "StageProgress",
     "TestRenders",

@@ -4,6 +4,7 @@ non-finite value, and checked before a run resumes from one."""
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import zipfile
@@ -14,7 +15,7 @@ from typing import Any
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from sparsecraft.errors import CheckpointError, NonFiniteError
+from sparsecraft.errors import CheckpointError, NonFiniteError, OutputError
 from sparsecraft.scene.io import atomic_write_bytes
 
 
@@ -77,9 +78,12 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         torch.save(checkpoint, buffer)
         try:
             atomic_write_bytes(path, buffer.getvalue())
-        except OSError as error:
-            reason = error.strerror or str(error)
+        except OutputError as error:
+            cause = error.__cause__
+            reason = getattr(cause, "strerror", None) or str(error)
+            full = getattr(cause, "errno", None) == errno.ENOSPC
+            remedy = "free space on its disk" if full else "make it writable"
             raise CheckpointError(
-                f"cannot write the checkpoint {path}: {reason} (folder {path.parent}); make it writable "
+                f"cannot write the checkpoint {path}: {reason} (folder {path.parent}); {remedy} "
                 "or choose another hydra.run.dir"
             ) from error

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import lightning as L
 
 from sparsecraft.render.occupancy import is_warmup, should_update
+from sparsecraft.render.rng import OCCUPANCY_STREAM, step_generator
 
 if TYPE_CHECKING:
     import torch
@@ -24,4 +25,9 @@ class OccupancyUpdate(L.Callback):
     ) -> None:
         step = trainer.global_step
         if should_update(step, self.every_n_steps):
-            pl_module.model.update_occupancy(warmup=is_warmup(step, self.warmup_steps))
+            generator = step_generator(pl_module.seed, step, OCCUPANCY_STREAM)
+            pl_module.model.update_occupancy(warmup=is_warmup(step, self.warmup_steps), generator=generator)
+            # Logged here, when it changes: reading it is a host sync on CUDA, not to be paid every step.
+            occupied = pl_module.model.occupancy_grid.occupied_fraction()
+            for logger in trainer.loggers:
+                logger.log_metrics({"train/occupied_fraction": occupied}, step=step)

@@ -58,7 +58,10 @@ class ProgressiveSchedule(L.Callback):
         datamodule = getattr(trainer, "datamodule", None)
         due = step % self.pool_every_n_steps == 0 or not self._pool_ready
         if datamodule is not None and getattr(datamodule, "taylor_pool", None) is not None and due:
-            datamodule.regenerate_taylor_pool(self.sigma_factor * eps)
+            # The pool of the last refresh step at or before this one (a resumed run rebuilds the one
+            # it had), with that step's sigma and draws.
+            refreshed = step - step % self.pool_every_n_steps
+            datamodule.regenerate_taylor_pool(self.sigma_factor * self.eps_at(refreshed), key=refreshed)
             self._pool_ready = True
 
     def on_train_batch_start(

@@ -217,9 +217,9 @@ class SceneDataModule(L.LightningDataModule):
     def val_scene(self) -> Scene:
         return self.test_scene
 
-    def regenerate_taylor_pool(self, sigma: float) -> None:
+    def regenerate_taylor_pool(self, sigma: float, key: int | None = None) -> None:
         if self.taylor_pool is not None:
-            self.taylor_pool.regenerate(sigma)
+            self.taylor_pool.regenerate(sigma, key)
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(_StepTokens(), batch_size=None, num_workers=0)

@@ -2,9 +2,24 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
+from sparsecraft.render.rng import random_integers
 from sparsecraft.scene.cameras import invert_rigid, rays_from_pixels
+
+
+@dataclass
+class TrainingRays:
+    """A batch of R training rays: origins (R, 3), unit directions (R, 3), target colours rgb (R, 3), the
+    view each came from (R,), and with masks the mask value (R,) in {0, 1} (else None)."""
+
+    origins: torch.Tensor
+    directions: torch.Tensor
+    rgb: torch.Tensor
+    view: torch.Tensor
+    mask: torch.Tensor | None = None
 
 
 class TrainRaySampler:
@@ -43,20 +58,19 @@ class TrainRaySampler:
             self.masks = self.masks.to(device)
         return self
 
-    def sample(self, num_rays: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Returns origins (R, 3), directions (R, 3), rgb (R, 3) and view (R,) for R = num_rays, and with
-        ``use_masks`` the mask (R,) in {0, 1}."""
+    def sample(self, num_rays: int, generator: torch.Generator | None = None) -> TrainingRays:
+        """``num_rays`` rays; with ``use_masks`` their mask, and the mask background as the target
+        colour outside it."""
         n, h, w, _ = self.images.shape
-        kwargs = {"device": self.device, "generator": generator}
-        view = torch.randint(0, n, (num_rays,), **kwargs)
-        row = torch.randint(0, h, (num_rays,), **kwargs)
-        col = torch.randint(0, w, (num_rays,), **kwargs)
+        # A generator on another device than the images (a CPU one for CUDA images) still serves.
+        view = random_integers(n, (num_rays,), self.device, generator)
+        row = random_integers(h, (num_rays,), self.device, generator)
+        col = random_integers(w, (num_rays,), self.device, generator)
         pixels = torch.stack([col.float() + 0.5, row.float() + 0.5], dim=-1)
         origins, directions = rays_from_pixels(pixels, self.intrinsics[view], self.camera_to_scene[view])
         rgb = self.images[view, row, col]
-        batch = {"origins": origins, "directions": directions, "rgb": rgb, "view": view}
-        if self.use_masks:
-            inside = self.masks[view, row, col].float()
-            batch["rgb"] = rgb * inside[:, None] + self.mask_background * (1.0 - inside[:, None])
-            batch["mask"] = inside
-        return batch
+        if not self.use_masks:
+            return TrainingRays(origins, directions, rgb, view)
+        inside = self.masks[view, row, col].float()
+        rgb = rgb * inside[:, None] + self.mask_background * (1.0 - inside[:, None])
+        return TrainingRays(origins, directions, rgb, view, mask=inside)

@@ -74,6 +74,7 @@ class BackgroundField(nn.Module):
         sh_degree: int = 4,
         active_levels: int | None = None,
         device: torch.device | str | None = None,
+        tcnn_dtype: str | None = None,
     ) -> None:
         super().__init__()
         self.radius = float(radius)
@@ -89,6 +90,7 @@ class BackgroundField(nn.Module):
             base_resolution=base_resolution,
             finest_resolution=finest_resolution,
             active_levels=active_levels,
+            tcnn_dtype=tcnn_dtype,
         )
         self.density_mlp = MLP(
             self.encoding.output_dim, self.feature_dim, density_hidden_dim, density_n_hidden_layers, "relu"

@@ -59,6 +59,7 @@ class SDFField(nn.Module):
         fd_eps: float | None = None,
         active_levels: int | None = None,
         device: torch.device | str | None = None,
+        tcnn_dtype: str | None = "float32",
     ) -> None:
         super().__init__()
         if radius <= 0:
@@ -85,6 +86,7 @@ class SDFField(nn.Module):
             base_resolution=base_resolution,
             finest_resolution=finest_resolution,
             active_levels=active_levels,
+            tcnn_dtype=tcnn_dtype,
         )
         mlp_in = self.encoding.output_dim + (3 if self.include_xyz else 0)
         self.mlp = MLP(

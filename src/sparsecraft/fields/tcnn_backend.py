@@ -12,6 +12,7 @@ import functools
 import importlib
 import logging
 from types import ModuleType
+from typing import Any
 
 import torch
 from torch import nn
@@ -95,10 +96,53 @@ class TcnnHashGrid(ProgressiveLevelState, nn.Module):
         """tcnn's flat parameter vector (entry-major, features innermost), the Parameter itself."""
         return self.encoding.params
 
+    def _load_from_state_dict(
+        self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any
+    ) -> None:
+        """Also load a table saved by the torch or fused grid (``table``, (N, F) or (F, N)): tcnn's
+        flat vector is the (N, F) table's rows in order, so a run moves between the backends."""
+        table = state_dict.pop(prefix + "table", None)
+        if table is not None and prefix + "encoding.params" not in state_dict:
+            params = self.encoding.params
+            n_entries = params.numel() // self.n_features_per_level
+            if tuple(table.shape) == (self.n_features_per_level, n_entries):
+                table = table.t()
+            if table.numel() != params.numel():
+                raise ConfigError(
+                    f"{prefix}table holds {table.numel()} values, the tcnn grid {params.numel()}: the "
+                    "checkpoint was trained with another hash grid size"
+                )
+            state_dict[prefix + "encoding.params"] = table.reshape(-1).to(params.dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (P, 3) in [0, 1]^3 -> (P, L * F) float32."""
         encoded = self.encoding(x.contiguous()).float()
         return encoded * self.level_mask()
+
+
+def resolve_hash_grid_backend(backend: str, device: torch.device | str | None = None) -> str:
+    """The concrete backend ('torch', 'fused' or 'tcnn') that ``backend`` means on ``device``.
+
+    'auto' is tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else fused when it can
+    run here, else torch (with a warning that says why the fused CPU encoder is missing). The others
+    are returned as they are.
+    """
+    key = str(backend).lower()
+    if key not in BACKENDS:
+        raise ConfigError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
+    if key != "auto":
+        return key
+    on_cuda = device is not None and torch.device(device).type == "cuda"
+    if on_cuda and tcnn_available():
+        return "tcnn"  # no fused encoder is built or looked for then
+    if fused_cpu.fused_available():
+        return "fused"
+    _warn_fused_missing()
+    return "torch"
+
+
+TCNN_DTYPES = {"float32": torch.float32, "float16": torch.float16}
 
 
 def make_hash_grid(
@@ -111,6 +155,7 @@ def make_hash_grid(
     base_resolution: int = 4,
     finest_resolution: int = 2048,
     active_levels: int | None = None,
+    tcnn_dtype: str | None = "float32",
 ) -> HashGrid | TcnnHashGrid:
     """Build a hash grid encoding with the given tcnn-style configuration.
 
@@ -119,21 +164,18 @@ def make_hash_grid(
     - 'fused': the fused encoders (:mod:`sparsecraft.fields.fused_cpu`): C++ on the CPU (built on
       first use), Triton on CUDA, torch for input gradients; ConfigError when neither can run here;
     - 'tcnn': tiny-cuda-nn, CUDA only, ConfigError when unavailable;
-    - 'auto': tcnn when ``tinycudann`` imports and ``device`` is a CUDA device, else fused, else torch
-      (with a warning that says why the fused CPU encoder is missing when it falls back to torch).
-    ``device`` is only a hint for 'auto'; the caller still moves the module where it belongs.
+    - 'auto': see :func:`resolve_hash_grid_backend`. ``device`` is only a hint for 'auto'; the caller
+      still moves the module where it belongs.
+    ``tcnn_dtype``: tcnn's parameter and feature precision, 'float32' or 'float16' (None: tcnn's
+    default, half on most GPUs). The SDF needs float32: its normals are finite differences of the
+    features over ~1e-3, where half precision rounding is of the same order. The other backends
+    compute in float32 whatever it says.
     """
-    key = str(backend).lower()
-    if key not in BACKENDS:
-        raise ConfigError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
-    if key == "auto":
-        on_cuda = device is not None and torch.device(device).type == "cuda"
-        if on_cuda and tcnn_available():
-            key = "tcnn"  # no fused encoder is built or looked for then
-        else:
-            key = "fused" if fused_cpu.fused_available() else "torch"
-            if key == "torch":
-                _warn_fused_missing()
+    key = resolve_hash_grid_backend(backend, device)
+    if tcnn_dtype is not None and tcnn_dtype not in TCNN_DTYPES:
+        raise ConfigError(
+            f"hash grid tcnn_dtype must be one of {sorted(TCNN_DTYPES)} or null, got {tcnn_dtype!r}"
+        )
     if key == "fused" and not fused_cpu.fused_available():
         raise ConfigError(
             f"hash grid backend 'fused': the C++ extension cannot be built here "
@@ -141,6 +183,7 @@ def make_hash_grid(
             f"use model.sdf_field.backend=torch"
         )
     grid_type = {"tcnn": TcnnHashGrid, "fused": fused_cpu.FusedHashGrid, "torch": HashGrid}[key]
+    extra = {"dtype": TCNN_DTYPES.get(tcnn_dtype)} if key == "tcnn" else {}
     return grid_type(
         n_levels=n_levels,
         n_features_per_level=n_features_per_level,
@@ -148,6 +191,7 @@ def make_hash_grid(
         base_resolution=base_resolution,
         finest_resolution=finest_resolution,
         active_levels=active_levels,
+        **extra,
     )
 
 

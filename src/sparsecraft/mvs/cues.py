@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from sparsecraft.errors import ConfigError, MVSError
+from sparsecraft.errors import ConfigError, MVSError, OutputError
 from sparsecraft.mvs.cloud import MVSCues
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig, colmap_dense, colmap_sparse
 from sparsecraft.mvs.file_backend import FileConfig, cues_from_file
@@ -286,8 +287,8 @@ def load_cached(path: Path, key: dict) -> dict | None:
                 "colours": torch.from_numpy(data["colours"].astype(np.float32)),
                 "info": json.loads(str(data["info"])),
             }
-    except (OSError, KeyError, ValueError) as error:
-        log.warning("ignoring unreadable MVS cache entry %s: %s", path, error)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:  # truncated: a bad zip
+        log.warning("ignoring unreadable MVS cache entry %s (recomputed): %s", path, error)
         return None
 
 
@@ -302,7 +303,10 @@ def save_cached(path: Path, key: dict, cues: MVSCues) -> None:
         key=np.array(json.dumps(key, sort_keys=True)),
         info=np.array(json.dumps(cues.info, sort_keys=True)),
     )
-    atomic_write_bytes(path, buffer.getvalue())
+    try:
+        atomic_write_bytes(path, buffer.getvalue())
+    except OutputError as error:  # a cache that cannot be written only costs the next run the time
+        log.warning("MVS cues not cached: %s", error)
 
 
 def _jsonable(value: object) -> bool:

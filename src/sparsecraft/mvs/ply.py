@@ -156,9 +156,12 @@ def _read_elements(body: bytes, fmt: str, elements: list[tuple[str, int, list]],
                 if len(rows) < count:
                     raise MVSError(f"{path}: expected {count} vertices, found {len(rows)}")
                 dtype = np.dtype([(p, code) for p, code in props])
-                values = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64).reshape(
-                    count, -1
-                )
+                try:  # (count, properties) also for count 0, where -1 could not be inferred
+                    values = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64).reshape(
+                        count, len(props)
+                    )
+                except ValueError as error:  # a word that is no number, a row too short
+                    raise MVSError(f"{path}: malformed vertex rows in the ASCII PLY ({error})") from error
                 out = np.empty(count, dtype=dtype)
                 for i, (p, _) in enumerate(props):
                     out[p] = values[:, i]

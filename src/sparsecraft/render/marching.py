@@ -89,16 +89,20 @@ def march_rays(
     if n_rays == 0:
         return RaySamples.empty(0, device, dtype)
     cumulative = counts.cumsum(0)
+    # The one host sync marching needs (on CUDA): the candidate count sizes every tensor below.
     total = int(cumulative[-1])
     if total == 0:
         return RaySamples.empty(n_rays, device, dtype)
 
     # Ray groups of about chunk_samples candidates each: rays are never split, so order is preserved.
     n_chunks = math.ceil(total / chunk_samples)
-    thresholds = torch.arange(1, n_chunks, device=device, dtype=torch.long) * chunk_samples
-    inner_bounds = torch.searchsorted(cumulative, thresholds, right=True).tolist()
-    bounds = sorted({0, n_rays, *inner_bounds})
-    cumulative_host = [0, *cumulative[[b - 1 for b in bounds[1:]]].tolist()]
+    if n_chunks == 1:  # a training batch: no further sync for the group bounds
+        bounds, cumulative_host = [0, n_rays], [0, total]
+    else:
+        thresholds = torch.arange(1, n_chunks, device=device, dtype=torch.long) * chunk_samples
+        inner_bounds = torch.searchsorted(cumulative, thresholds, right=True).tolist()
+        bounds = sorted({0, n_rays, *inner_bounds})
+        cumulative_host = [0, *cumulative[[b - 1 for b in bounds[1:]]].tolist()]
 
     indices_parts, starts_parts, ends_parts = [], [], []
     for chunk_id, (begin, end) in enumerate(zip(bounds[:-1], bounds[1:])):
@@ -118,8 +122,9 @@ def march_rays(
         if occupancy_grid is not None:
             midpoints = 0.5 * (t_starts + t_ends)
             points = origins[ray_ids] + directions[ray_ids] * midpoints[:, None]
-            keep = occupancy_grid.query(points)
-            ray_ids, t_starts, t_ends = ray_ids[keep], t_starts[keep], t_ends[keep]
+            # One nonzero (a host sync on CUDA) serves the three gathers; three boolean masks sync thrice.
+            kept = torch.nonzero(occupancy_grid.query(points)).squeeze(1)
+            ray_ids, t_starts, t_ends = ray_ids[kept], t_starts[kept], t_ends[kept]
         indices_parts.append(ray_ids)
         starts_parts.append(t_starts)
         ends_parts.append(t_ends)

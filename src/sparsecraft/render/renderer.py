@@ -64,6 +64,7 @@ def render_rays(
     max_samples_per_ray: int | None = None,
     termination_threshold: float | None = None,
     wave_steps: int = 64,
+    max_shaded_samples: int | None = None,
 ) -> dict[str, Any]:
     """Render R rays through the SDF foreground in [-radius, radius]^3 and an optional background.
 
@@ -82,7 +83,9 @@ def render_rays(
     ``wave_steps`` samples per ray and stop a ray once its transmittance is below the threshold, so the
     samples behind a surface are never evaluated. A pixel then differs from the full render by at most
     the threshold (times its colour); the per-sample outputs are left out and num_samples_foreground
-    counts the samples evaluated.
+    counts the samples evaluated. 0 terminates no ray early (the full render, shaded in waves).
+    ``max_shaded_samples`` (with a threshold): the most samples one call of the fields gets, which
+    bounds the evaluation's memory whatever the rays' sample counts.
     """
     n_rays = origins.shape[0]
     device, dtype = origins.device, origins.dtype
@@ -105,7 +108,7 @@ def render_rays(
     if n_fg > 0 and termination_threshold is not None:
         shaded = shade_in_waves(
             samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio,
-            termination_threshold, wave_steps,
+            termination_threshold, wave_steps, max_shaded_samples,
         )  # fmt: skip
         rgb_foreground, opacity, depth, normal, n_fg = shaded
         sdf = gradients = alpha = weights = None
@@ -233,16 +236,22 @@ def shade_in_waves(
     cos_anneal_ratio: float,
     threshold: float,
     wave_steps: int,
+    max_samples: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Foreground compositing with early ray termination; the evaluation counterpart of render_rays.
 
     Wave k shades samples [k * wave_steps, (k + 1) * wave_steps) of every ray whose transmittance
     before the wave is still above ``threshold``; each wave's weights are its own segmented
-    transmittance times the carried one, which equals the full product. Returns rgb (R, 3), opacity
-    (R,), depth (R,), normal (R, 3) and the number of samples shaded.
+    transmittance times the carried one, which equals the full product. A wave of more than
+    ``max_samples`` samples is shaded in consecutive parts of at most that many, each carrying the
+    transmittance of the parts before it (a ray's samples are contiguous and in order, so a ray split
+    between two parts composites exactly as in one). Returns rgb (R, 3), opacity (R,), depth (R,),
+    normal (R, 3) and the number of samples shaded.
     """
     if wave_steps < 1:
         raise ValueError(f"wave_steps must be >= 1, got {wave_steps}")
+    if max_samples is not None and max_samples < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
     n_rays = samples.n_rays
     ray_indices = samples.ray_indices
     rank = torch.arange(len(samples), device=ray_indices.device) - segment_starts(ray_indices, n_rays)
@@ -262,21 +271,26 @@ def shade_in_waves(
                 break
             continue
         shaded += selected.numel()
-        wave_samples = RaySamples(
-            ray_indices[selected], samples.t_starts[selected], samples.t_ends[selected], n_rays
-        )
-        part = shade_samples(
-            wave_samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio, carried
-        )
-        rgb += part.rgb
-        opacity += part.opacity
-        depth += part.depth
-        normal_sum += part.normal_sum
-        # The wave's total transmittance per ray; an opaque sample (alpha = 1) stops its ray exactly.
-        clear = torch.ones(n_rays, device=ray_indices.device, dtype=dtype).scatter_reduce_(
-            0, wave_samples.ray_indices, (1.0 - part.alpha).to(dtype), reduce="prod"
-        )
-        carried = carried * clear
+        part_size = selected.numel() if max_samples is None else max_samples
+        for part_indices in torch.split(selected, part_size):
+            part_samples = RaySamples(
+                ray_indices[part_indices],
+                samples.t_starts[part_indices],
+                samples.t_ends[part_indices],
+                n_rays,
+            )
+            part = shade_samples(
+                part_samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio, carried
+            )
+            rgb += part.rgb
+            opacity += part.opacity
+            depth += part.depth
+            normal_sum += part.normal_sum
+            # The part's total transmittance per ray; an opaque sample (alpha = 1) stops its ray exactly.
+            clear = torch.ones(n_rays, device=ray_indices.device, dtype=dtype).scatter_reduce_(
+                0, part_samples.ray_indices, (1.0 - part.alpha).to(dtype), reduce="prod"
+            )
+            carried = carried * clear
     normal = F.normalize(normal_sum, dim=-1, eps=1e-12)
     return rgb, opacity, depth, normal, shaded
 

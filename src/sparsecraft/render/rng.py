@@ -1,5 +1,6 @@
 """Random draws for the renderer on any device from a generator that may live on another (a CPU
-generator serves CUDA tensors, so runs are reproducible across devices)."""
+generator serves CUDA tensors, so runs are reproducible across devices), and the per-step generators
+that make a resumed run draw what an uninterrupted one drew."""
 
 from __future__ import annotations
 
@@ -22,3 +23,16 @@ def random_integers(
     if generator is None:
         return torch.randint(high, shape, device=device)
     return torch.randint(high, shape, generator=generator, device=generator.device).to(device)
+
+
+# Independent streams of one step: what the training step draws, and the occupancy grid's refresh.
+TRAINING_STREAM, OCCUPANCY_STREAM = 1, 2
+
+
+def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
+    """A CPU generator whose draws depend on (seed, step, stream) only. Training draws its rays, fill
+    colours, eikonal points and pairs from it, so a run resumed from a checkpoint at step k makes the
+    same draws at step k + 1 as a run never stopped, whatever else (data loaders, validation) drew
+    from torch's global generator in between."""
+    mixed = int(seed) * 0x9E3779B97F4A7C15 + int(step) * 0xBF58476D1CE4E5B9 + int(stream) * 0x94D049BB133111EB
+    return torch.Generator().manual_seed(mixed % (1 << 63))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import re
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +59,7 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path) as archive:
             return {key: archive[key] for key in archive.files}
-    except (OSError, ValueError, EOFError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:  # a truncated npz is a bad zip
         raise SceneError(f"cannot read camera file {path}: {error}") from error
 
 
@@ -113,9 +114,11 @@ def load_dtu(
     image_paths = list_images(root / "image")
     num_cameras = _count_cameras(cameras)
     if num_cameras != len(image_paths):
+        # A gap in world_mat_0, world_mat_1, ... is a damaged file rather than a missing image: name it.
+        missing = [f"world_mat_{i}" for i in range(len(image_paths)) if f"world_mat_{i}" not in cameras]
         raise SceneError(
             f"{len(image_paths)} images in {root / 'image'} but {num_cameras} cameras (world_mat_i) "
-            f"in {cameras_path}"
+            f"in {cameras_path}" + (f" ({', '.join(missing[:3])} missing)" if missing else "")
         )
 
     intrinsics, world_to_camera, scale_mats = [], [], []

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 
-from sparsecraft.errors import SceneError
+from sparsecraft.errors import OutputError, SceneError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 
@@ -91,12 +91,24 @@ def current_umask() -> int:
     return mask
 
 
+# The ending of the atomic writer's temporary files (``.NAME.XXXXXXXX.tmp`` beside ``NAME``).
+TEMPORARY_SUFFIX = ".tmp"
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``, with the
-    mode a plain ``open`` would give (0666 less the umask: mkstemp's temporary file is owner-only)."""
+    mode a plain ``open`` would give (0666 less the umask: mkstemp's temporary file is owner-only).
+
+    Raises OutputError naming ``path`` when it cannot be written (a full disk, no permission); an
+    earlier file at ``path`` is then left as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(
+            dir=path.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX
+        )
+    except OSError as error:
+        raise unwritable(path, error) from error
     try:
         with os.fdopen(handle, "wb") as stream:
             stream.write(data)
@@ -104,11 +116,27 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             os.fsync(stream.fileno())
         os.chmod(temporary, 0o666 & ~current_umask())
         os.replace(temporary, path)
-    except BaseException:
+    except BaseException as error:
         if os.path.exists(temporary):
             os.unlink(temporary)
+        if isinstance(error, OSError):
+            raise unwritable(path, error) from error
         raise
     return path
+
+
+def unwritable(path: Path, error: OSError) -> OutputError:
+    """The error of an output that cannot be written, naming it and the system's reason."""
+    return OutputError(f"cannot write {path}: {error.strerror or error}")
+
+
+def stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """The temporary files ``atomic_write_bytes`` left in ``folder`` and below when its process was
+    killed mid-write (``.NAME.XXXXXXXX.tmp``): never a finished output, and a checkpoint's is large."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(path for path in folder.rglob(f".*{TEMPORARY_SUFFIX}") if path.is_file())
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
