@@ -89,7 +89,11 @@ def score(path: Path, scene_dir: Path, views: str, out: Path) -> dict | None:
 
 def outside_hull_share(run_dir: Path, scene_dir: Path, views: str) -> float:
     """Largest piece of the raw mesh outside the training views' visual hull, as a share of its faces."""
-    from sparsecraft.eval.dtu import _cameras_from_projections, dtu_projections, largest_piece_outside_hull
+    from sparsecraft.eval.dtu_clean import (
+        _cameras_from_projections,
+        dtu_projections,
+        largest_piece_outside_hull,
+    )
 
     mesh = trimesh.load(run_dir / "mesh" / "mesh_scene.ply", process=False)
     view_ids = [int(v) for v in views.split(",")]

@@ -10,18 +10,20 @@ import trimesh
 
 from sparsecraft.errors import EvaluationError
 from sparsecraft.eval.dtu import (
+    dtu_scores,
+    evaluate_dtu,
+    find_dtu_eval_files,
+    radius_downsample,
+    sample_mesh_dtu,
+)
+from sparsecraft.eval.dtu_clean import (
     clean_dtu_mesh,
     dilate_masks,
     dtu_projections,
-    dtu_scores,
     ellipse_kernel,
-    evaluate_dtu,
     face_components,
     faces_hit_in_masks,
-    find_dtu_eval_files,
-    radius_downsample,
     ray_backend,
-    sample_mesh_dtu,
 )
 from sparsecraft.scene.cameras import camera_centres, intrinsics_matrix, look_at
 
@@ -262,7 +264,7 @@ def test_embree_and_raster_ray_culls_agree():
     if ray_backend("auto") != "embree":
         pytest.skip("embreex is not installed")
     mesh, _, masks, projections, _ = synthetic_cleaning_scene()
-    from sparsecraft.eval.dtu import _cameras_from_projections
+    from sparsecraft.eval.dtu_clean import _cameras_from_projections
 
     cameras = _cameras_from_projections(projections)
     dilated = dilate_masks(masks)

@@ -8,7 +8,7 @@ import trimesh
 
 from sparsecraft.callbacks.mesh_export import clean_mesh
 from sparsecraft.eval.chamfer import visible_faces
-from sparsecraft.eval.dtu import faces_hit_in_masks
+from sparsecraft.eval.dtu_clean import faces_hit_in_masks
 from sparsecraft.export.mesh import Mesh
 from sparsecraft.scene.cameras import camera_centres, intrinsics_matrix, look_at
 from sparsecraft.scene.synthetic import make_synthetic_scene
@@ -72,7 +72,7 @@ def test_clean_mesh_removes_a_planted_floater_and_keeps_the_seen_object():
 
 
 def test_the_largest_piece_outside_the_visual_hull_is_the_planted_floater():
-    from sparsecraft.eval.dtu import largest_piece_outside_hull
+    from sparsecraft.eval.dtu_clean import largest_piece_outside_hull
 
     scene = make_synthetic_scene("primitives", views=[23, 24, 33], width=160, height=120)
     gt = scene.ground_truth

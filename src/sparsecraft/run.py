@@ -187,7 +187,8 @@ def dtu_metrics(
     """The DTU protocol on the exported mesh: SparseNeuS cleaning with the training views' masks, the
     cleaned mesh written to ``mesh/mesh_dtu_clean.ply`` (millimetres), then DTUeval-python's Chamfer
     against the official files in ``eval_dir``. Returns ``dtu/*`` scores."""
-    from sparsecraft.eval.dtu import clean_dtu_mesh, evaluate_dtu
+    from sparsecraft.eval.dtu import evaluate_dtu
+    from sparsecraft.eval.dtu_clean import clean_dtu_mesh
     from sparsecraft.export.mesh import Mesh, write_mesh_atomic
     from sparsecraft.scene.dtu import scan_number
 

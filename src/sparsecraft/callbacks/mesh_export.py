@@ -70,7 +70,7 @@ def constrained_region(
     ``seen``: space inside at least one training image; ``auto``: hull when the run trained on the
     masks, else seen; ``none``: everywhere (None). From 3 views the hash grid keeps surfaces that no
     ray ever passed through, out of every image (hash collisions with the object's cells)."""
-    from sparsecraft.eval.dtu import dilate_masks
+    from sparsecraft.eval.dtu_clean import dilate_masks
     from sparsecraft.scene.visual_hull import in_visual_hull
 
     if check_carve_mode(mode) == "none":
@@ -90,10 +90,10 @@ def constrained_region(
 
 def clean_mesh(mesh: Mesh, scene: Scene, min_component_faces: int) -> tuple[Mesh, np.ndarray, dict]:
     """The surface the training views of ``scene`` see (scene frame): the DTU cleaning
-    (:func:`sparsecraft.eval.dtu.clean_dtu_mesh`) with the scene's object masks, or with the whole
+    (:func:`sparsecraft.eval.dtu_clean.clean_dtu_mesh`) with the scene's object masks, or with the whole
     images when it has none. Returns the cleaned mesh (possibly empty), the indices (K,) of its faces in
     ``mesh`` and the face counts per stage."""
-    from sparsecraft.eval.dtu import clean_dtu_mesh
+    from sparsecraft.eval.dtu_clean import clean_dtu_mesh
 
     if scene.masks is not None:
         masks = [mask.numpy() for mask in scene.masks]

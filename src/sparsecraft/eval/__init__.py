@@ -13,7 +13,8 @@ from sparsecraft.eval.chamfer import (
     sample_mesh_surface,
     visible_surface_points,
 )
-from sparsecraft.eval.dtu import CleanedMesh, clean_dtu_mesh, dtu_projections, evaluate_dtu
+from sparsecraft.eval.dtu import evaluate_dtu
+from sparsecraft.eval.dtu_clean import CleanedMesh, clean_dtu_mesh, dtu_projections
 from sparsecraft.eval.image_metrics import lpips, psnr, regnerf_average, ssim
 from sparsecraft.eval.lpips_vgg import LpipsVGG, load_lpips_vgg
 

@@ -1,98 +1,36 @@
-"""``python -m sparsecraft.report <multirun dir or run dirs...> [--out PREFIX] [--metrics k1,k2] [--table T]``
-
-Collects ``metrics.json`` of every run below the given folders (a Hydra multirun folder, or several run
-folders) and writes one row per run, labelled by the run's command-line overrides, as a markdown table
-(printed, and ``PREFIX.md``) and a CSV file (``PREFIX.csv``).
-
-With ``--table T`` it instead prints one of the paper's tables with our numbers beside the published ones
-(``sparsecraft.eval.published``), and writes ``PREFIX.md`` and ``PREFIX.json``. T is one of
-``dtu_recon`` (tab:reconstruction_comparison), ``dtu_nvs`` (tab:novelview_comparison), ``ablation_losses``
-(tab:ablation_chamfer), ``ablation_progressive`` (tab:prog_psnr), ``ablation_taylor`` (tab:taylor_chamfer).
-Each run says what it was through Hydra's ``.hydra/config.yaml`` (``name``, ``data.scan``, ``data.root``,
-``data.views``) and ``.hydra/hydra.yaml`` (``hydra.runtime.choices.ablation``).
-"""
+"""The paper's tables built from runs (``--table``): DTU reconstruction (tab:reconstruction_comparison),
+DTU novel views (tab:novelview_comparison) and the ablations (tab:ablation_chamfer, tab:prog_psnr,
+tab:taylor_chamfer), our numbers beside the published ones, with notes on which runs each cell took."""
 
 from __future__ import annotations
 
-import argparse
-import csv
-import io
-import json
-import math
-import re
-import sys
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
 
-import yaml
-from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
-
-from sparsecraft.errors import EvaluationError, SparseCraftError
-from sparsecraft.scene.dtu import scan_number
+from sparsecraft.errors import EvaluationError
+from sparsecraft.report.aggregate import (
+    NOT_AVAILABLE,
+    Aggregate,
+    Column,
+    PaperTable,
+    best_published,
+    debug_note,
+    lpips_cell,
+    lpips_reasons,
+    mean,
+    runs_text,
+    scan_mean,
+)
+from sparsecraft.report.runs import RunInfo, first_number, number, read_runs
 
 if TYPE_CHECKING:
     from sparsecraft.eval.published import AblationColumn
 
-DEFAULT_METRICS = (
-    "mesh/accuracy",
-    "mesh/completeness",
-    "mesh/overall",
-    "mesh/fscore_0.01",
-    "test/psnr",
-    "test/ssim",
-    "test/lpips",
-    "test/masked_psnr",
-    "time/total_s",
-)
-
-
-def run_label(run_dir: Path) -> str:
-    """The overrides that made this run, from Hydra's ``.hydra/overrides.yaml`` (else the folder name)."""
-    overrides_file = run_dir / ".hydra" / "overrides.yaml"
-    if overrides_file.is_file():
-        overrides = [str(item) for item in OmegaConf.load(overrides_file)]
-        return " ".join(overrides) or run_dir.name
-    return run_dir.name
-
-
-def collect(folders: list[Path]) -> list[tuple[str, dict]]:
-    rows = []
-    for folder in folders:
-        for metrics_file in sorted(folder.rglob("metrics.json")):
-            rows.append((run_label(metrics_file.parent), json.loads(metrics_file.read_text())))
-    return rows
-
-
-def format_value(value: object) -> str:
-    if isinstance(value, float):
-        return f"{value:.4f}"
-    return "" if value is None else str(value)
-
-
-def tables(rows: list[tuple[str, dict]], metrics: list[str]) -> tuple[str, str]:
-    """(markdown, csv) texts of one row per run."""
-    header = ["run", *metrics]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(header)
-    for label, values in rows:
-        cells = [format_value(values.get(metric)) for metric in metrics]
-        lines.append("| " + " | ".join([label, *cells]) + " |")
-        writer.writerow([label, *cells])
-    return "\n".join(lines) + "\n", buffer.getvalue()
-
-
-# ------------------------------------------------------------------ the paper's tables (--table)
 TABLE_CHOICES = ("dtu_recon", "dtu_nvs", "ablation_losses", "ablation_progressive", "ablation_taylor")
 # Runs without a recorded ablation choice predate the group; its default is the full method.
 FULL_METHOD_CHOICES = (None, "full")
-EMPTY_CELL = "—"
-NOT_AVAILABLE = "n/a"
 CHAMFER_UNITS = {"dtu/overall": "mm", "mesh/overall": "fraction of radius"}
 
 
@@ -102,203 +40,6 @@ def _published() -> ModuleType:
     from sparsecraft.eval import published
 
     return published
-
-
-@dataclass(frozen=True)
-class RunInfo:
-    """One run folder: its metrics and what it was (from Hydra's files).
-
-    scan: the DTU scan number (None for synthetic or unknown scenes); views: ``data.views`` as written;
-    nvs_views: 3 / 6 / 9 for a run of the DTU novel-view protocol, else None; ablation / debug: Hydra's
-    choices of those groups (None when not recorded).
-    """
-
-    path: Path
-    metrics: dict
-    name: str | None
-    scan: int | None
-    views: object
-    nvs_views: int | None
-    ablation: str | None
-    debug: str | None
-
-
-@dataclass(frozen=True)
-class Best:
-    """A published best value of a column and the method(s) that reach it (several on a tie)."""
-
-    value: float
-    methods: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class Column:
-    """A table column: the key of its cells in each row, its title, and the decimals of its floats."""
-
-    key: str
-    title: str
-    digits: int = 2
-
-
-@dataclass
-class PaperTable:
-    """A paper table with our row(s): cells are floats, strings, ``Best`` or None (no value)."""
-
-    name: str
-    label: str
-    title: str
-    columns: list[Column]
-    rows: list[dict] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-
-
-def read_yaml_mapping(path: Path) -> dict:
-    """A YAML file as a plain dict, interpolations left as text ({} when the file is missing).
-
-    Hydra's ``.hydra/config.yaml`` keeps ``${...}`` unresolved, and resolvers such as ``hydra:`` fail
-    outside a Hydra run: the keys we need are read without resolving anything."""
-    if not path.is_file():
-        return {}
-    try:
-        loaded = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
-    except (OSError, yaml.YAMLError, OmegaConfBaseException) as error:
-        raise EvaluationError(f"cannot read {path}: {error}".replace("\n", " ")) from error
-    return loaded if isinstance(loaded, dict) else {}
-
-
-def nvs_view_count(views: object, name: object) -> int | None:
-    """3 / 6 / 9 for a run of the DTU novel-view protocol (``data.views=dtu_nvs_N``), else None.
-
-    A named split decides; only an unnamed selection (an int, a list) falls back on the experiment name
-    ``dtu_nvs_<N>view``."""
-    if isinstance(views, str) and not re.fullmatch(r"[\d,\s]*", views):
-        match = re.fullmatch(r"dtu_nvs_(\d+)", views.strip())
-        return int(match.group(1)) if match else None
-    match = re.fullmatch(r"dtu_nvs_(\d+)view", name) if isinstance(name, str) else None
-    return int(match.group(1)) if match else None
-
-
-def read_run(run_dir: Path) -> RunInfo:
-    """The ``RunInfo`` of a folder holding ``metrics.json`` (and, normally, ``.hydra/``)."""
-    metrics_file = run_dir / "metrics.json"
-    try:
-        metrics = json.loads(metrics_file.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise EvaluationError(f"cannot read {metrics_file}: {error}") from error
-    if not isinstance(metrics, dict):
-        raise EvaluationError(f"{metrics_file} holds no JSON object")
-    config = read_yaml_mapping(run_dir / ".hydra" / "config.yaml")
-    if not config:  # a run made without Hydra's folder: the resolved copy run.py writes
-        config = read_yaml_mapping(run_dir / "config.yaml")
-    hydra_config = read_yaml_mapping(run_dir / ".hydra" / "hydra.yaml").get("hydra") or {}
-    choices = (hydra_config.get("runtime") or {}).get("choices") or {}
-    data = config.get("data") if isinstance(config.get("data"), dict) else {}
-    name = config.get("name")
-    scan = scan_number(data.get("scan"), data.get("root") if isinstance(data.get("root"), str) else None)
-    if scan is None:  # run.py records the scan its DTU evaluation used (runs without Hydra's files)
-        scan = scan_number(metrics.get("dtu/scan"), None)
-    return RunInfo(
-        path=run_dir,
-        metrics=metrics,
-        name=name if isinstance(name, str) else None,
-        scan=scan,
-        views=data.get("views"),
-        nvs_views=nvs_view_count(data.get("views"), name),
-        ablation=choices.get("ablation"),
-        debug=choices.get("debug"),
-    )
-
-
-def read_runs(folder: Path) -> list[RunInfo]:
-    """Every run below ``folder`` (found by its ``metrics.json``), in path order."""
-    return [read_run(metrics_file.parent) for metrics_file in sorted(folder.rglob("metrics.json"))]
-
-
-def number(metrics: dict, key: str) -> float | None:
-    """``metrics[key]`` as a finite float, else None (missing, a string, NaN)."""
-    value = metrics.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        return None
-    return float(value)
-
-
-def first_number(metrics: dict, keys: Iterable[str]) -> float | None:
-    """The first of ``keys`` that ``metrics`` holds as a number."""
-    for key in keys:
-        value = number(metrics, key)
-        if value is not None:
-            return value
-    return None
-
-
-def mean(values: Iterable[float]) -> float:
-    """The arithmetic mean of a non-empty iterable."""
-    values = list(values)
-    return sum(values) / len(values)
-
-
-@dataclass(frozen=True)
-class Aggregate:
-    """A mean over scans of per-scan means, and how many runs and scans it took."""
-
-    value: float | None
-    runs: int
-    scans: int
-
-
-def scan_mean(runs: Iterable[RunInfo], value: Callable[[RunInfo], float | None]) -> Aggregate:
-    """Mean over scans of the per-scan mean of ``value(run)``; runs where it is None are left out.
-
-    Averaging per scan first weighs every scan alike, as the paper's per-scene means do, however many
-    runs (view sets, repeats) a scan has. A run without a scan number counts as a scene of its own."""
-    groups: dict[object, list[float]] = {}
-    for run in runs:
-        result = value(run)
-        if result is not None:
-            groups.setdefault(run.scan if run.scan is not None else run.path, []).append(result)
-    if not groups:
-        return Aggregate(None, 0, 0)
-    return Aggregate(
-        mean(mean(group) for group in groups.values()), sum(map(len, groups.values())), len(groups)
-    )
-
-
-def best_published(candidates: dict[str, float], higher_is_better: bool) -> Best:
-    """The best of ``{method: value}`` and every method that ties it."""
-    best = max(candidates.values()) if higher_is_better else min(candidates.values())
-    return Best(best, tuple(method for method, value in candidates.items() if value == best))
-
-
-def runs_text(count: int) -> str:
-    """'1 run', '2 runs'."""
-    return f"{count} run" if count == 1 else f"{count} runs"
-
-
-def debug_note(runs: list[RunInfo]) -> list[str]:
-    """A warning when runs used a debug preset: their numbers are not from the paper's settings."""
-    presets = sorted({run.debug for run in runs if run.debug})
-    if not presets:
-        return []
-    count = sum(1 for run in runs if run.debug)
-    return [f"{count} of the {len(runs)} runs used debug preset(s) {', '.join(presets)}: shortened training"]
-
-
-def lpips_reasons(runs: Iterable[RunInfo], value: Callable[[RunInfo], float | None]) -> list[str]:
-    """The distinct ``test/lpips_unavailable`` reasons of the runs where ``value`` (their LPIPS) is None."""
-    reasons = []
-    for run in runs:
-        reason = run.metrics.get("test/lpips_unavailable")
-        if value(run) is None and isinstance(reason, str) and reason not in reasons:
-            reasons.append(reason)
-    return reasons
-
-
-def lpips_cell(cell: Aggregate, runs: list[RunInfo]) -> float | str | None:
-    """A cell that needs LPIPS: the mean where runs measured it, ``n/a`` where there are runs but none
-    measured it (no LPIPS weights), None (printed —) where there are no runs."""
-    if cell.value is not None or not runs:
-        return cell.value
-    return NOT_AVAILABLE
 
 
 # ---- dtu_recon: tab:reconstruction_comparison
@@ -621,112 +362,3 @@ def build_table(table: str, folders: list[Path]) -> PaperTable:
     if table == "dtu_nvs":
         return dtu_nvs_table(found)
     return ablation_table(table, found)
-
-
-def format_cell(value: object, digits: int) -> str:
-    """A cell as markdown text: floats at ``digits`` decimals, ``Best`` with its method(s), None as —."""
-    if value is None:
-        return EMPTY_CELL
-    if isinstance(value, Best):
-        return f"{value.value:.{digits}f} ({' / '.join(value.methods)})"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def table_markdown(table: PaperTable) -> str:
-    """The table as markdown: a title naming the paper's label, the rows, then the notes as a list."""
-    lines = [f"### {table.title} (paper: {table.label})", ""]
-    lines.append("| " + " | ".join(column.title for column in table.columns) + " |")
-    lines.append("|" + "---|" * len(table.columns))
-    for row in table.rows:
-        cells = [format_cell(row.get(column.key), column.digits) for column in table.columns]
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += [""] + [f"- {note}" for note in table.notes]
-    return "\n".join(lines) + "\n"
-
-
-def json_cell(value: object) -> object:
-    """A cell as JSON: numbers at full precision, ``Best`` as {value, methods}."""
-    if isinstance(value, Best):
-        return {"value": value.value, "methods": list(value.methods)}
-    return value
-
-
-def table_json(table: PaperTable) -> str:
-    """The table's numbers as JSON (the same cells as the markdown, unrounded)."""
-    payload = {
-        "table": table.name,
-        "paper_label": table.label,
-        "title": table.title,
-        "columns": [{"key": column.key, "title": column.title} for column in table.columns],
-        "rows": [{key: json_cell(value) for key, value in row.items()} for row in table.rows],
-        "notes": table.notes,
-    }
-    return json.dumps(payload, indent=2, ensure_ascii=False) + "\n"
-
-
-def suffixed(prefix: Path, suffix: str) -> Path:
-    """``PREFIX`` + ``suffix``, keeping any dot already in the prefix (``table.v2`` -> ``table.v2.md``)."""
-    return prefix.with_name(prefix.name + suffix)
-
-
-def write_table(table: PaperTable, prefix: Path) -> None:
-    """``PREFIX.md`` and ``PREFIX.json``, each written through a temporary file and ``os.replace``."""
-    from sparsecraft.scene.io import atomic_write_text
-
-    atomic_write_text(suffixed(prefix, ".md"), table_markdown(table))
-    atomic_write_text(suffixed(prefix, ".json"), table_json(table))
-
-
-def report_table(table: str, folders: list[Path], out: Path | None) -> int:
-    """``--table``: print the paper table (and write it); library errors become one line and status 2."""
-    try:
-        result = build_table(table, folders)
-        print(table_markdown(result))
-        if out is not None:
-            write_table(result, out)
-    except SparseCraftError as error:
-        print(f"sparsecraft: error: {error}".replace("\n", " "), file=sys.stderr)
-        return 2
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sparsecraft.report", description=__doc__.splitlines()[0])
-    parser.add_argument("folders", nargs="+", type=Path)
-    parser.add_argument(
-        "--out", type=Path, default=None, help="write PREFIX.md and PREFIX.csv (PREFIX.json with --table)"
-    )
-    parser.add_argument("--metrics", default=",".join(DEFAULT_METRICS))
-    parser.add_argument(
-        "--table",
-        choices=TABLE_CHOICES,
-        default=None,
-        help="print this paper table with our numbers beside it",
-    )
-    args = parser.parse_args(argv)
-    missing = [str(f) for f in args.folders if not f.is_dir()]
-    if missing:
-        print(f"sparsecraft.report: error: no such folder: {', '.join(missing)}", file=sys.stderr)
-        return 2
-    if args.table is not None:
-        return report_table(args.table, args.folders, args.out)
-    rows = collect(args.folders)
-    if not rows:
-        print(
-            f"sparsecraft.report: error: no metrics.json below {', '.join(map(str, args.folders))}",
-            file=sys.stderr,
-        )
-        return 2
-    markdown, comma_separated = tables(rows, args.metrics.split(","))
-    print(markdown)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.with_suffix(".md").write_text(markdown)
-        args.out.with_suffix(".csv").write_text(comma_separated)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
