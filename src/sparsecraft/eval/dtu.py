@@ -12,9 +12,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.io
-import scipy.ndimage
-import scipy.sparse
-import scipy.sparse.csgraph
 import torch
 import trimesh
 from scipy.spatial import cKDTree

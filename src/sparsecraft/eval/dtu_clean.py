@@ -10,13 +10,11 @@ an option without rtree, which is not a dependency.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.io
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -36,16 +34,6 @@ from sparsecraft.scene.cameras import decompose_projection, image_rays
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-    # A prediction for evaluate_dtu: a mesh / point-cloud file, a mesh, a point cloud, (V, F), or points.
-    Prediction = (
-        str
-        | os.PathLike[str]
-        | trimesh.Trimesh
-        | trimesh.PointCloud
-        | tuple[torch.Tensor | ArrayLike, torch.Tensor | ArrayLike]
-        | torch.Tensor
-        | ArrayLike
-    )
 
 # SparseNeuS cleaning defaults.
 MASK_DILATION = 11
