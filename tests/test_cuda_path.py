@@ -219,6 +219,7 @@ def test_int32_corner_indices_give_the_same_values_and_gradients_and_halve_the_s
     assert bytes64 >= 8 * 8 * 8 * 3000 and bytes32 <= 0.5 * bytes64 + 1024
 
 
+@pytest.mark.slow
 def test_a_training_step_syncs_the_host_at_most_three_times(tmp_path, single_thread, monkeypatch):
     import lightning as L
     from tests.host_syncs import HostSyncCounter
@@ -282,11 +283,13 @@ def test_the_memory_arithmetic_of_the_torch_grid_matches_a_measured_peak():
     assert 0.85 < estimate / measured < 1.2, (estimate, measured)
 
 
+@pytest.mark.slow
 def test_a_run_records_the_backend_it_resolved(finished_tiny_run):
     saved = OmegaConf.load(finished_tiny_run / "config.yaml")
     assert saved.model.sdf_field.backend in ("fused", "torch")
 
 
+@pytest.mark.slow
 def test_a_torch_grid_checkpoint_resumes_training_on_the_tcnn_grid(tmp_path, monkeypatch, stand_in_tcnn):
     import lightning as L
     from tests.test_end_to_end import TINY

@@ -137,6 +137,7 @@ def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):
     assert all(value == min(1 + step // 10, 12) for step, value in levels)
 
 
+@pytest.mark.slow
 def test_bad_input_gives_one_line_error_and_nonzero_exit(tmp_path):
     env = dict(os.environ, SPARSECRAFT_CACHE=str(tmp_path / "cache"))
     command = [

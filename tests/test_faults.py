@@ -449,6 +449,7 @@ def cli_subprocess(*overrides: str, cache: Path, **popen) -> subprocess.Popen:
     )
 
 
+@pytest.mark.slow
 def test_the_real_command_prints_one_line_and_no_traceback(scene, tmp_path, shared_cache):
     truncate(scene / "image" / "000002.png")
     before = file_hashes(scene)
@@ -502,6 +503,7 @@ def read_only(folder: Path) -> None:
     folder.chmod(0o555)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("locked", "words"), UNWRITABLE)
 def test_unwritable_outputs_end_with_one_line_naming_the_folder(scene, tmp_path, shared_cache, locked, words):
     popen = without_root_privileges()

@@ -73,6 +73,7 @@ def test_fused_matches_torch_in_float64_outside_the_cube_and_with_masking():
     torch.testing.assert_close(grad, expected_grad, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_fused_table_gradient_passes_gradcheck():
     _, fused = twin_grids(MIXED, dtype=torch.float64)
     points = sample_points(20, torch.float64)

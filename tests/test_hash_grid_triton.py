@@ -47,6 +47,7 @@ CHECK = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_triton_kernels_match_the_torch_encoder_in_the_interpreter():
     env = dict(os.environ, TRITON_INTERPRET="1")
     result = subprocess.run(

@@ -348,6 +348,7 @@ def test_mvs_command_writes_a_world_frame_ply(tmp_path):
     assert main([f"data=dtu:{DTU_SCAN24}", "colour=1"]) == 2
 
 
+@pytest.mark.slow
 def test_prepare_recovers_the_poses_of_rendered_views_up_to_a_similarity(tmp_path):
     """Ten neighbouring views of the built-in scene, as photos without cameras: SfM registers all of
     them, and after the similarity that best maps the centres, centres, rotations and focal agree."""

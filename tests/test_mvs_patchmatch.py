@@ -109,6 +109,7 @@ def test_slanted_window_ncc_is_a_correlation_on_flat_sources():
 
 
 # ----------------------------------------------------------------------------------- analytic planes
+@pytest.mark.slow
 @pytest.mark.parametrize("normal", [[0.0, 0.0, -1.0], [0.6, 0.0, -0.8], [0.0, -0.5, -0.866]])
 def test_patchmatch_recovers_planes_at_wide_baselines(normal):
     # 35 degrees between the outer views, as on the DTU novel-view-synthesis sets.
@@ -136,25 +137,28 @@ def test_too_few_points_names_views_angles_and_remedies():
 
 
 # ------------------------------------------------------------------------ built-in scene, NVS positions
+# The widest baselines (3 views) at the experiments' 400x300; the denser 6- and 9-view sets at 200x150,
+# which halves their time (the real scan's tests keep 400x300 for every set).
 @pytest.mark.parametrize(
-    "split",
+    ("split", "width", "height"),
     [
-        "dtu_nvs_3",
-        pytest.param("dtu_nvs_6", marks=pytest.mark.slow),
-        pytest.param("dtu_nvs_9", marks=pytest.mark.slow),
+        pytest.param("dtu_nvs_3", 400, 300, marks=pytest.mark.slow),
+        pytest.param("dtu_nvs_6", 200, 150, marks=pytest.mark.slow),
+        pytest.param("dtu_nvs_9", 200, 150, marks=pytest.mark.slow),
     ],
 )
-def test_patchmatch_on_the_synthetic_scene_at_the_nvs_positions(split, tmp_path_factory):
+def test_patchmatch_on_the_synthetic_scene_at_the_nvs_positions(split, width, height, tmp_path_factory):
     from sparsecraft.scene.synthetic import make_synthetic_scene
 
     cache = tmp_path_factory.getbasetemp() / "synthetic-cache"
     scene = make_synthetic_scene(
-        "primitives", views=NAMED_SPLITS[split], width=400, height=300, cache_dir=cache
+        "primitives", views=NAMED_SPLITS[split], width=width, height=height, cache_dir=cache
     )
     start = time.perf_counter()
     cues = extract_cues(scene, None, PatchMatchConfig(num_threads=2))
     metrics = surface_metrics(scene, cues.points, cues.normals)
-    print(f"\npatchmatch primitives {split} 400x300: {time.perf_counter() - start:.1f} s, {metrics}")
+    elapsed = time.perf_counter() - start
+    print(f"\npatchmatch primitives {split} {width}x{height}: {elapsed:.1f} s, {metrics}")
     assert metrics["points"] >= 20_000
     assert metrics["median"] <= 0.005
     assert metrics["p90"] <= 0.02

@@ -181,6 +181,7 @@ def surface_metrics(scene, cues) -> dict:
     }
 
 
+@pytest.mark.slow
 def test_planesweep_on_the_synthetic_scene(primitives_scene):
     start = time.perf_counter()
     cues = extract_cues(primitives_scene, None, PlaneSweepConfig(num_threads=1))
