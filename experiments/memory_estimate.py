@@ -195,13 +195,13 @@ def measure(backend: str, samples: int, levels: int, mode: str) -> dict:
     start = peak_reset(device)
     if mode == "train":
         out = model.render(origins, directions, cos_anneal_ratio=1.0, background_color=background)
-        loss = out["rgb"].abs().mean() + (out["sample_gradients"].norm(dim=-1) - 1).square().mean()
+        loss = out.rgb.abs().mean() + (out.sample_gradients.norm(dim=-1) - 1).square().mean()
         eikonal = torch.rand(cfg.system.eikonal_uniform_points, 3, device=device) * 2 - 1
         loss = loss + (model.geometry(eikonal)[1].norm(dim=-1) - 1).square().mean()
         pairs = torch.rand(2 * cfg.system.taylor_pairs, 3, device=device) * 2 - 1
         loss = loss + model.geometry(pairs)[0].abs().mean()
         loss.backward()
-        foreground = int(out["num_samples_foreground"])
+        foreground = out.num_samples_foreground
     else:
         model.eval_termination = None
         model.eval_max_samples = samples

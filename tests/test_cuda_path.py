@@ -187,10 +187,10 @@ def test_the_sample_budget_bounds_every_field_call_and_keeps_the_image():
         origins, directions, recorded_sdf, position_colour, inv_s,
         termination_threshold=0.0, max_shaded_samples=budget, **common,
     )  # fmt: skip
-    assert full["num_samples_foreground"] > 5 * budget  # so the budget did split the waves
+    assert full.num_samples_foreground > 5 * budget  # so the budget did split the waves
     assert calls and max(calls) <= budget
     for key in ("rgb", "opacity", "depth", "normal"):
-        torch.testing.assert_close(bounded[key], full[key], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(getattr(bounded, key), getattr(full, key), rtol=1e-5, atol=1e-5)
 
 
 def test_int32_corner_indices_give_the_same_values_and_gradients_and_halve_the_saved_index(monkeypatch):

@@ -424,8 +424,8 @@ def test_occupancy_skipping_matches_dense_rendering(colour_fn):
     skipped = render_rays(
         origins, directions, sphere_sdf, colour_fn, torch.tensor(inv_s), occupancy_grid=grid, **common
     )
-    assert (dense["rgb"] - skipped["rgb"]).abs().max() < 1e-3
-    assert dense["num_samples"] > 4 * skipped["num_samples"]
+    assert (dense.rgb - skipped.rgb).abs().max() < 1e-3
+    assert dense.num_samples > 4 * skipped.num_samples
 
 
 def test_occupancy_skipping_at_the_training_step_size():
@@ -437,20 +437,20 @@ def test_occupancy_skipping_at_the_training_step_size():
     skipped = render_rays(
         origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), occupancy_grid=grid, **common
     )
-    assert dense["num_samples"] > 6 * skipped["num_samples"]
-    diff = (dense["rgb"] - skipped["rgb"]).abs().amax(dim=-1)
-    on_sphere = dense["opacity"] > 0.5
+    assert dense.num_samples > 6 * skipped.num_samples
+    diff = (dense.rgb - skipped.rgb).abs().amax(dim=-1)
+    on_sphere = dense.opacity > 0.5
     assert diff[on_sphere].max() < 1e-3
     # Rays off the sphere differ only by the 1e-5 alpha floor of each skipped sample.
-    n_skipped = torch.bincount(dense["ray_indices"], minlength=256) - torch.bincount(
-        skipped["ray_indices"], minlength=256
+    n_skipped = torch.bincount(dense.ray_indices, minlength=256) - torch.bincount(
+        skipped.ray_indices, minlength=256
     )
     assert (diff <= 1e-3 + 1.1e-5 * n_skipped).all()
     # The skipped samples carried almost no weight.
     t_near, t_far, _ = ray_aabb_intersect(origins, directions, 1.0)
     samples = march_rays(origins, directions, t_near, t_far, step)
     dropped = ~grid.query(samples.positions(RayBundle(origins, directions)))
-    assert dense["sample_weights"][dropped].max() < 1e-2
+    assert dense.sample_weights[dropped].max() < 1e-2
 
 
 @pytest.mark.parametrize("use_grid", [False, True])
@@ -472,11 +472,11 @@ def test_rendered_depth_and_normal_of_a_sphere(use_grid):
     clear_hit = discriminant > 0.01  # grazing rays are only partly opaque
     missed = discriminant < -0.01
     assert clear_hit.sum() > 50 and missed.sum() > 20
-    assert (out["opacity"][clear_hit] > 0.999).all()
-    assert (out["opacity"][missed] < 0.02).all()
-    assert (out["depth"] - t_hit)[clear_hit].abs().max() < 3e-3
+    assert (out.opacity[clear_hit] > 0.999).all()
+    assert (out.opacity[missed] < 0.02).all()
+    assert (out.depth - t_hit)[clear_hit].abs().max() < 3e-3
     true_normal = F.normalize(origins + directions * t_hit[:, None], dim=-1)
-    cosine = (out["normal"] * true_normal).sum(dim=-1)[clear_hit]
+    cosine = (out.normal * true_normal).sum(dim=-1)[clear_hit]
     assert (cosine > 1 - 1e-4).all()
 
 
@@ -508,16 +508,16 @@ def test_background_compositing_closed_form():
     t_start = torch.where(hit, t_exit, torch.full_like(t_exit, near))
     opacity_bg = 1 - torch.exp(-density_value * (far - t_start))
     expected_bg = opacity_bg[:, None] * bg_colour + (1 - opacity_bg[:, None]) * fill
-    assert torch.allclose(out["opacity_background"], opacity_bg, atol=1e-5)
-    assert torch.allclose(out["rgb_background"], expected_bg, atol=1e-5)
+    assert torch.allclose(out.opacity_background, opacity_bg, atol=1e-5)
+    assert torch.allclose(out.rgb_background, expected_bg, atol=1e-5)
     # The missed ray sees only the background; the others C_fg + C_bg (1 - O_fg).
-    assert out["opacity"][1] == 0 and torch.allclose(out["rgb"][1], expected_bg[1], atol=1e-5)
-    o_fg = out["opacity"][[0, 2]]
+    assert out.opacity[1] == 0 and torch.allclose(out.rgb[1], expected_bg[1], atol=1e-5)
+    o_fg = out.opacity[[0, 2]]
     assert (o_fg > 0.999).all()
-    expected = out["rgb_foreground"][[0, 2]] + expected_bg[[0, 2]] * (1 - o_fg[:, None])
-    assert torch.allclose(out["rgb"][[0, 2]], expected, atol=1e-6)
-    assert out["num_samples_background"] == 3 * 32
-    assert out["num_samples"] == out["num_samples_foreground"] + 96
+    expected = out.rgb_foreground[[0, 2]] + expected_bg[[0, 2]] * (1 - o_fg[:, None])
+    assert torch.allclose(out.rgb[[0, 2]], expected, atol=1e-6)
+    assert out.num_samples_background == 3 * 32
+    assert out.num_samples == out.num_samples_foreground + 96
 
     plain = render_rays(
         origins,
@@ -529,7 +529,7 @@ def test_background_compositing_closed_form():
         step_size=0.01,
         background_color=fill,
     )
-    assert torch.equal(plain["rgb"][1], fill)
+    assert torch.equal(plain.rgb[1], fill)
 
 
 def test_render_outputs_and_gradients():
@@ -559,12 +559,12 @@ def test_render_outputs_and_gradients():
             stratified=True,
             generator=torch.Generator().manual_seed(0),
         )
-        n = out["num_samples_foreground"]
-        assert out["sample_gradients"].shape == (n, 3) and out["sample_specular"].shape == (n, 1)
-        assert out["ray_indices"].shape == (n,) and out["num_samples"] == n
-        assert out["rgb"].shape == (36, 3) and out["depth"].shape == (36,) and out["normal"].shape == (36, 3)
+        n = out.num_samples_foreground
+        assert out.sample_gradients.shape == (n, 3) and out.sample_colours["specular_logit"].shape == (n, 1)
+        assert out.ray_indices.shape == (n,) and out.num_samples == n
+        assert out.rgb.shape == (36, 3) and out.depth.shape == (36,) and out.normal.shape == (36, 3)
         radius.grad = tint.grad = None
-        out["rgb"].sum().backward()
+        out.rgb.sum().backward()
         assert radius.grad is not None and torch.isfinite(radius.grad) and radius.grad != 0
         assert tint.grad is not None and (tint.grad != 0).all()
     with pytest.raises(ConfigError, match="model.opacity"):
@@ -597,7 +597,7 @@ def test_render_handles_rays_without_samples():
         step_size=0.01,
         background_color=torch.tensor([0.3, 0.3, 0.3]),
     )
-    assert out["num_samples"] == 0 and torch.allclose(out["rgb"], torch.tensor([[0.3, 0.3, 0.3]]))
+    assert out.num_samples == 0 and torch.allclose(out.rgb, torch.tensor([[0.3, 0.3, 0.3]]))
 
 
 def test_chunked_rendering_matches_unchunked():
@@ -612,10 +612,13 @@ def test_chunked_rendering_matches_unchunked():
     full = render_rays(origins, directions, sphere_sdf, position_colour, inv_s, **kwargs)
     chunked = render_rays_chunked(origins, directions, sphere_sdf, position_colour, inv_s, chunk=50, **kwargs)
     for key in ("rgb", "opacity", "depth", "normal"):
-        assert torch.allclose(full[key], chunked[key], atol=1e-6), key
-    assert chunked["num_samples"] == full["num_samples"]
-    assert not any(key.startswith("sample_") or key == "ray_indices" for key in chunked)
-    assert not chunked["rgb"].requires_grad
+        assert torch.allclose(getattr(full, key), getattr(chunked, key), atol=1e-6), key
+    assert chunked.num_samples == full.num_samples
+    # The per-sample outputs are left empty.
+    assert chunked.ray_indices.numel() == 0 and chunked.sample_gradients.shape == (0, 3)
+    assert chunked.sample_sdf.numel() == 0 and chunked.sample_weights.numel() == 0
+    assert not chunked.sample_colours
+    assert not chunked.rgb.requires_grad
 
 
 def test_next_train_ray_count():
@@ -645,14 +648,14 @@ def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
         termination_threshold=0.0, wave_steps=wave_steps, **common,
     )  # fmt: skip
     for key in ("rgb", "opacity", "depth", "normal"):
-        torch.testing.assert_close(exact[key], full[key], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(getattr(exact, key), getattr(full, key), rtol=1e-5, atol=1e-5)
     threshold = 1e-4
     terminated = render_rays(
         origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
         termination_threshold=threshold, wave_steps=wave_steps, **common,
     )  # fmt: skip
     # Colours are at most 1 and the background fill too: the dropped light is below the threshold.
-    assert (terminated["rgb"] - full["rgb"]).abs().max() <= threshold + 1e-6
-    assert (terminated["opacity"] - full["opacity"]).abs().max() <= threshold + 1e-6
+    assert (terminated.rgb - full.rgb).abs().max() <= threshold + 1e-6
+    assert (terminated.opacity - full.opacity).abs().max() <= threshold + 1e-6
     # The grid keeps a band at the front and one at the back of the sphere; the back one is never shaded.
-    assert terminated["num_samples_foreground"] < 0.6 * full["num_samples_foreground"]
+    assert terminated.num_samples_foreground < 0.6 * full.num_samples_foreground

@@ -7,12 +7,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from sparsecraft.render.occupancy import OccupancyGrid, sdf_occupancy
-from sparsecraft.render.renderer import render_rays, render_rays_chunked
+from sparsecraft.render.renderer import RayRender, render_rays, render_rays_chunked
+
+
+@dataclass
+class ViewRender:
+    """An evaluation render of a view (or any grid of rays): rgb (..., 3), foreground opacity (...),
+    depth (...), normal (..., 3); the system adds the target image ``gt`` (..., 3) and the view's ``name``."""
+
+    rgb: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    normal: torch.Tensor
+    gt: torch.Tensor | None = None
+    name: str | None = None
 
 
 class SparseCraftModel(nn.Module):
@@ -127,7 +141,7 @@ class SparseCraftModel(nn.Module):
         background_color: torch.Tensor,
         stratified: bool = True,
         generator: torch.Generator | None = None,
-    ) -> dict:
+    ) -> RayRender:
         """Training render of rays (R, 3), (R, 3) with per-sample outputs for the losses."""
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified)
         return render_rays(origins, directions, generator=generator, **kwargs)
@@ -142,9 +156,9 @@ class SparseCraftModel(nn.Module):
         cos_anneal_ratio: float,
         background_color: torch.Tensor,
         between_chunks: Callable[[], None] | None = None,
-    ) -> dict:
+    ) -> ViewRender:
         """Evaluation render of a whole pinhole view: intrinsics (3, 3), OpenCV scene_to_camera (4, 4);
-        outputs as ``render_image``, (H, W, ...) on ``background_color``'s device."""
+        images (H, W, ...) on ``background_color``'s device."""
         from sparsecraft.scene.cameras import image_rays
 
         origins, directions = image_rays(intrinsics, scene_to_camera, height, width)
@@ -166,9 +180,9 @@ class SparseCraftModel(nn.Module):
         cos_anneal_ratio: float,
         background_color: torch.Tensor,
         between_chunks: Callable[[], None] | None = None,
-    ) -> dict:
-        """Evaluation render of rays (..., 3) in chunks; returns rgb (..., 3), depth (...), normal (..., 3),
-        opacity (...). ``between_chunks``: called before each chunk (may raise to stop)."""
+    ) -> ViewRender:
+        """Evaluation render of rays (..., 3) in chunks, as images of the rays' shape. ``between_chunks``:
+        called before each chunk (may raise to stop)."""
         shape = origins.shape[:-1]
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified=False)
         out = render_rays_chunked(
@@ -182,8 +196,9 @@ class SparseCraftModel(nn.Module):
             between_chunks=between_chunks,
             **kwargs,
         )
-        return {
-            key: value.reshape(*shape, *value.shape[1:])
-            for key, value in out.items()
-            if torch.is_tensor(value) and value.dim() >= 1 and value.shape[0] == origins[..., 0].numel()
-        }
+        return ViewRender(
+            rgb=out.rgb.reshape(*shape, 3),
+            opacity=out.opacity.reshape(shape),
+            depth=out.depth.reshape(shape),
+            normal=out.normal.reshape(*shape, 3),
+        )

@@ -13,7 +13,7 @@ import torch
 from sparsecraft import losses as loss_terms
 from sparsecraft.errors import ConfigError, NonFiniteError
 from sparsecraft.eval.image_metrics import psnr as psnr_metric
-from sparsecraft.model import SparseCraftModel
+from sparsecraft.model import SparseCraftModel, ViewRender
 from sparsecraft.render.opacity import cos_anneal_ratio as cos_anneal
 from sparsecraft.render.renderer import next_train_ray_count
 from sparsecraft.render.rng import TRAINING_STREAM, random_uniform, step_generator
@@ -201,9 +201,9 @@ class SparseCraftSystem(L.LightningModule):
             stratified=True,
             generator=generator,
         )
-        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out["rgb"], rays.rgb)}
+        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out.rgb, rays.rgb)}
         if weights["eikonal"] > 0:
-            gradients = [out["sample_gradients"]]
+            gradients = [out.sample_gradients]
             if self.eikonal_uniform_points > 0:
                 radius = self.model.radius
                 unit = random_uniform((self.eikonal_uniform_points, 3), self.device, torch.float32, generator)
@@ -216,9 +216,10 @@ class SparseCraftSystem(L.LightningModule):
                     "system.losses.mask is > 0 but the training rays carry no mask: set data.use_masks=true "
                     "(with a scene that has masks) or the mask weight to 0"
                 )
-            terms["mask"] = loss_terms.mask_bce(out["opacity"], rays.mask)
-        if weights["specular"] > 0 and out.get("sample_specular") is not None:
-            terms["specular"] = loss_terms.specular_regulariser(out["sample_specular"])
+            terms["mask"] = loss_terms.mask_bce(out.opacity, rays.mask)
+        specular = out.sample_colours.get("specular_logit")
+        if weights["specular"] > 0 and specular is not None:
+            terms["specular"] = loss_terms.specular_regulariser(specular)
         cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")
         if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
             terms.update(self.cue_losses(weights, generator))
@@ -234,16 +235,16 @@ class SparseCraftSystem(L.LightningModule):
         if step % self.trainer.log_every_n_steps == 0:
             for name, value in terms.items():
                 self.log(f"train/{name}", value.detach(), on_step=True)
-            psnr = -10 * torch.log10(((out["rgb"] - rays.rgb) ** 2).mean().detach())
+            psnr = -10 * torch.log10(((out.rgb - rays.rgb) ** 2).mean().detach())
             self.log("train/psnr", psnr, prog_bar=True)
             self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
             self.log("train/num_rays", float(self.num_rays), on_step=True)
-            self.log("train/num_samples", float(out["num_samples"]), on_step=True)
+            self.log("train/num_samples", float(out.num_samples), on_step=True)
 
         if self.rays.dynamic:
             # num_samples counts foreground and background samples, like the target.
             self.num_rays = next_train_ray_count(
-                self.num_rays, int(out["num_samples"]), self.target_samples, self.rays.max_rays
+                self.num_rays, out.num_samples, self.target_samples, self.rays.max_rays
             )
             self.train_num_rays.fill_(self.num_rays)
         return loss
@@ -331,9 +332,9 @@ class SparseCraftSystem(L.LightningModule):
         return terms
 
     # -------------------------------------------------------- evaluation
-    def render_view(self, scene: Scene, index: int, background: float = 0.0) -> dict[str, torch.Tensor]:
+    def render_view(self, scene: Scene, index: int, background: float = 0.0) -> ViewRender:
         """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, with
-        the datamodule's evaluation target as ``gt``."""
+        the datamodule's evaluation target as ``gt`` and the view's file name."""
         out = self.model.render_camera(
             scene.intrinsics[index],
             scene.scene_to_camera[index],
@@ -343,14 +344,15 @@ class SparseCraftSystem(L.LightningModule):
             background_color=torch.full((3,), background, device=self.device),
             between_chunks=self.stop_on_sigterm,
         )
-        bad = int((~torch.isfinite(out["rgb"])).any(dim=-1).sum())
+        bad = int((~torch.isfinite(out.rgb)).any(dim=-1).sum())
         if bad:
             raise NonFiniteError(
                 f"view {scene.names[index]}: {bad} rendered pixels are non-finite at step {self.global_step} "
                 "(the network diverged); lower system.optimizer.lr"
             )
-        out["rgb"] = out["rgb"].clamp(0, 1)
-        out["gt"] = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
+        out.rgb = out.rgb.clamp(0, 1)
+        out.gt = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
+        out.name = scene.names[index]
         return out
 
     def stop_on_sigterm(self) -> None:
@@ -361,15 +363,15 @@ class SparseCraftSystem(L.LightningModule):
         if getattr(self._trainer, "received_sigterm", False):
             raise SIGTERMException
 
-    def validation_step(self, batch: torch.Tensor, batch_idx: int) -> dict[str, torch.Tensor]:
+    def validation_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
         scene = self.trainer.datamodule.val_scene
         background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
         out = self.render_view(scene, int(batch[0]), background)
-        value = psnr_metric(out["rgb"], out["gt"])
+        value = psnr_metric(out.rgb, out.gt)
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
         return out
 
-    def test_step(self, batch: torch.Tensor, batch_idx: int) -> dict[str, torch.Tensor | str]:
+    def test_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
         from sparsecraft.eval.image_metrics import image_metrics
 
         scene = self.trainer.datamodule.test_scene
@@ -378,12 +380,11 @@ class SparseCraftSystem(L.LightningModule):
         out = self.render_view(scene, index, background)
         mask = None if scene.masks is None else scene.masks[index].to(self.device)
         datamodule = self.trainer.datamodule
-        metrics = image_metrics(out["rgb"], out["gt"], mask=mask, lpips_model=datamodule.lpips_model)
+        metrics = image_metrics(out.rgb, out.gt, mask=mask, lpips_model=datamodule.lpips_model)
         if datamodule.lpips_model is None:
             metrics["lpips_unavailable"] = datamodule.lpips_unavailable
         metrics["view"] = int(scene.view_ids[index])
         self.test_results.append(metrics)
-        out["name"] = scene.names[index]
         return out
 
     def on_test_epoch_start(self) -> None:

@@ -289,7 +289,7 @@ def model_renderer(model, cos_anneal_ratio: Callable[[], float], device) -> Rend
             cos_anneal_ratio=cos_anneal_ratio(),
             background_color=torch.zeros(3, device=device),
         )
-        return out["rgb"]
+        return out.rgb
 
     return render
 

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import lightning as L
 import numpy as np
 import torch
 
 from sparsecraft.scene.io import write_image_atomic
+
+if TYPE_CHECKING:
+    from sparsecraft.model import ViewRender
 
 
 def depth_to_image(depth: torch.Tensor, opacity: torch.Tensor | None = None) -> torch.Tensor:
@@ -27,13 +30,13 @@ def normal_to_image(normal: torch.Tensor) -> torch.Tensor:
     return (normal * 0.5 + 0.5).clamp(0, 1)
 
 
-def visual_grid(out: dict) -> torch.Tensor:
+def visual_grid(out: ViewRender) -> torch.Tensor:
     """prediction | ground truth | depth | normal side by side, (H, 4W, 3) in [0, 1]."""
     panels = [
-        out["rgb"],
-        out["gt"],
-        depth_to_image(out["depth"], out.get("opacity")),
-        normal_to_image(out["normal"]),
+        out.rgb,
+        out.gt,
+        depth_to_image(out.depth, out.opacity),
+        normal_to_image(out.normal),
     ]
     return torch.cat([p.float().cpu() for p in panels], dim=1)
 
@@ -53,7 +56,7 @@ class ValidationImages(L.Callback):
         self,
         trainer: L.Trainer,
         pl_module: L.LightningModule,
-        outputs: dict[str, torch.Tensor] | None,
+        outputs: ViewRender | None,
         batch: torch.Tensor,
         batch_idx: int,
         dataloader_idx: int = 0,
@@ -74,17 +77,17 @@ class TestRenders(L.Callback):
         self,
         trainer: L.Trainer,
         pl_module: L.LightningModule,
-        outputs: dict[str, torch.Tensor | str],
+        outputs: ViewRender,
         batch: torch.Tensor,
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        stem = Path(outputs["name"]).stem
+        stem = Path(outputs.name).stem
         panels = {
-            "pred": outputs["rgb"],
-            "gt": outputs["gt"],
-            "depth": depth_to_image(outputs["depth"], outputs.get("opacity")),
-            "normal": normal_to_image(outputs["normal"]),
+            "pred": outputs.rgb,
+            "gt": outputs.gt,
+            "depth": depth_to_image(outputs.depth, outputs.opacity),
+            "normal": normal_to_image(outputs.normal),
         }
         for kind, image in panels.items():
             array = (image.float().cpu().numpy() * 255).round().clip(0, 255).astype(np.uint8)

@@ -15,7 +15,7 @@ C = C_fg + C_bg (1 - O_fg).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -36,10 +36,50 @@ SdfFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 ColorFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
 BackgroundFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
-# Per-ray outputs that render_rays_chunked concatenates; everything per-sample is dropped there.
-PER_RAY_KEYS = ("rgb", "opacity", "depth", "normal", "rgb_foreground", "rgb_background", "opacity_background")
-COUNT_KEYS = ("num_samples", "num_samples_foreground", "num_samples_background")
-SAMPLE_KEY_NAMES = {"specular_logit": "sample_specular"}
+# Per-ray outputs, which render_rays_chunked concatenates (it drops the per-sample ones).
+PER_RAY_FIELDS = (
+    "rgb",
+    "opacity",
+    "depth",
+    "normal",
+    "rgb_foreground",
+    "rgb_background",
+    "opacity_background",
+)
+
+
+@dataclass
+class RayRender:
+    """What ``render_rays`` gives for R rays and the S foreground samples it shaded.
+
+    Per ray: rgb (R, 3), foreground opacity (R,), depth (R,) = sum w t_mid, normal (R, 3) (re-normalised),
+    rgb_foreground (R, 3) = sum w c, rgb_background (R, 3) = C_bg, opacity_background (R,). Counts:
+    num_samples_foreground, num_samples_background. Per foreground sample (empty after early
+    termination or chunking): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf,
+    sample_weights, sample_alpha (S,), and sample_colours, the colour function's other outputs by name
+    (e.g. "specular_logit" (S, 1)).
+    """
+
+    rgb: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    normal: torch.Tensor
+    rgb_foreground: torch.Tensor
+    rgb_background: torch.Tensor
+    opacity_background: torch.Tensor
+    num_samples_foreground: int
+    num_samples_background: int
+    ray_indices: torch.Tensor
+    sample_gradients: torch.Tensor
+    sample_sdf: torch.Tensor
+    sample_weights: torch.Tensor
+    sample_alpha: torch.Tensor
+    sample_colours: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def num_samples(self) -> int:
+        """Foreground and background samples: what the adaptive ray count aims at."""
+        return self.num_samples_foreground + self.num_samples_background
 
 
 def render_rays(
@@ -65,19 +105,12 @@ def render_rays(
     termination_threshold: float | None = None,
     wave_steps: int = 64,
     max_shaded_samples: int | None = None,
-) -> dict[str, Any]:
+) -> RayRender:
     """Render R rays through the SDF foreground in [-radius, radius]^3 and an optional background.
 
     origins, directions: (R, 3), directions of unit length; inv_s: scalar sharpness; background_color:
     (3,) fill behind everything (default black). The background model starts at the cube exit, or at
     ``background_near`` for rays that miss the cube, and ends at ``background_far``.
-
-    Returns per ray: rgb (R, 3), opacity (R,) of the foreground, depth (R,) = sum w t_mid, normal (R, 3)
-    (re-normalised), rgb_foreground (R, 3) = sum w c, rgb_background (R, 3) = C_bg,
-    opacity_background (R,); counts (int): num_samples (foreground + background, for the adaptive ray
-    count), num_samples_foreground, num_samples_background; per foreground sample (S = the foreground
-    count): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf (S,),
-    sample_weights (S,), sample_alpha (S,), plus the extra colour outputs.
 
     ``termination_threshold`` (evaluation, no autograd): shade the foreground in waves of
     ``wave_steps`` samples per ray and stop a ray once its transmittance is below the threshold, so the
@@ -104,7 +137,8 @@ def render_rays(
         max_samples_per_ray=max_samples_per_ray,
     )
     n_fg = len(samples)
-    out: dict[str, Any] = {"ray_indices": samples.ray_indices}
+    ray_indices = samples.ray_indices
+    sample_colours: dict[str, torch.Tensor] = {}
     if n_fg > 0 and termination_threshold is not None:
         shaded = shade_in_waves(
             samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio,
@@ -112,15 +146,13 @@ def render_rays(
         )  # fmt: skip
         rgb_foreground, opacity, depth, normal, n_fg = shaded
         sdf = gradients = alpha = weights = None
-        out["ray_indices"] = samples.ray_indices.new_zeros(0)
+        ray_indices = samples.ray_indices.new_zeros(0)
     elif n_fg > 0:
         shaded = shade_samples(samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio)
         sdf, gradients, alpha, weights = shaded.sdf, shaded.gradients, shaded.alpha, shaded.weights
         rgb_foreground, opacity, depth = shaded.rgb, shaded.opacity, shaded.depth
         normal = F.normalize(shaded.normal_sum, dim=-1, eps=1e-12)
-        for key, value in shaded.colours.items():
-            if key != "rgb":
-                out[SAMPLE_KEY_NAMES.get(key, f"sample_{key}")] = value
+        sample_colours = {key: value for key, value in shaded.colours.items() if key != "rgb"}
     else:
         # No sample anywhere (all rays missed or the grid is empty): the fields are not called.
         sdf = gradients = alpha = weights = None
@@ -128,11 +160,6 @@ def render_rays(
         opacity = torch.zeros(n_rays, device=device, dtype=dtype)
         depth = torch.zeros(n_rays, device=device, dtype=dtype)
         normal = torch.zeros((n_rays, 3), device=device, dtype=dtype)
-    out["sample_gradients"] = gradients if gradients is not None else origins.new_zeros((0, 3))
-    out["sample_sdf"] = sdf if sdf is not None else origins.new_zeros(0)
-    out["sample_weights"] = weights if weights is not None else origins.new_zeros(0)
-    out["sample_alpha"] = alpha if alpha is not None else origins.new_zeros(0)
-
     fill = (
         torch.zeros(3, device=device, dtype=dtype)
         if background_color is None
@@ -155,7 +182,7 @@ def render_rays(
         opacity_background = torch.zeros(n_rays, device=device, dtype=dtype)
         rgb_background = fill.expand(n_rays, 3)
 
-    out.update(
+    return RayRender(
         rgb=rgb_foreground + rgb_background * (1.0 - opacity[:, None]),
         opacity=opacity,
         depth=depth,
@@ -163,11 +190,15 @@ def render_rays(
         rgb_foreground=rgb_foreground,
         rgb_background=rgb_background,
         opacity_background=opacity_background,
-        num_samples=n_fg + n_bg,
         num_samples_foreground=n_fg,
         num_samples_background=n_bg,
+        ray_indices=ray_indices,
+        sample_gradients=gradients if gradients is not None else origins.new_zeros((0, 3)),
+        sample_sdf=sdf if sdf is not None else origins.new_zeros(0),
+        sample_weights=weights if weights is not None else origins.new_zeros(0),
+        sample_alpha=alpha if alpha is not None else origins.new_zeros(0),
+        sample_colours=sample_colours,
     )
-    return out
 
 
 @dataclass
@@ -306,36 +337,42 @@ def render_rays_chunked(
     chunk: int = 2048,
     between_chunks: Callable[[], None] | None = None,
     **render_kwargs: Any,
-) -> dict[str, Any]:
+) -> RayRender:
     """``render_rays`` over chunks of ``chunk`` rays without autograd, for evaluation. ``between_chunks``
     is called before each chunk (it may raise to stop a long render, e.g. on SIGTERM).
 
-    Returns the per-ray outputs concatenated (PER_RAY_KEYS) and the sample counts summed; per-sample
-    tensors are dropped. An ``sdf_fn`` that differentiates with autograd must re-enable grad itself.
+    The per-ray outputs are concatenated and the sample counts summed; the per-sample ones are left
+    empty. An ``sdf_fn`` that differentiates with autograd must re-enable grad itself.
     """
     if chunk < 1:
         raise ValueError(f"ray chunk must be >= 1, got {chunk}")
-    parts: dict[str, list[torch.Tensor]] = {key: [] for key in PER_RAY_KEYS}
-    counts = dict.fromkeys(COUNT_KEYS, 0)
+    parts: list[RayRender] = []
     for begin in range(0, origins.shape[0], chunk):
         if between_chunks is not None:
             between_chunks()
-        result = render_rays(
-            origins[begin : begin + chunk],
-            directions[begin : begin + chunk],
-            sdf_fn,
-            color_fn,
-            inv_s,
-            **render_kwargs,
+        parts.append(
+            render_rays(
+                origins[begin : begin + chunk],
+                directions[begin : begin + chunk],
+                sdf_fn,
+                color_fn,
+                inv_s,
+                **render_kwargs,
+            )
         )
-        for key in PER_RAY_KEYS:
-            parts[key].append(result[key])
-        for key in COUNT_KEYS:
-            counts[key] += result[key]
-    if origins.shape[0] == 0:
-        empty = render_rays(origins, directions, sdf_fn, color_fn, inv_s, **render_kwargs)
-        return {**{key: empty[key] for key in PER_RAY_KEYS}, **counts}
-    return {**{key: torch.cat(parts[key]) for key in PER_RAY_KEYS}, **counts}
+    if not parts:
+        parts.append(render_rays(origins, directions, sdf_fn, color_fn, inv_s, **render_kwargs))
+    empty = origins.new_zeros(0)
+    return RayRender(
+        **{name: torch.cat([getattr(part, name) for part in parts]) for name in PER_RAY_FIELDS},
+        num_samples_foreground=sum(part.num_samples_foreground for part in parts),
+        num_samples_background=sum(part.num_samples_background for part in parts),
+        ray_indices=empty.long(),
+        sample_gradients=origins.new_zeros((0, 3)),
+        sample_sdf=empty,
+        sample_weights=empty,
+        sample_alpha=empty,
+    )
 
 
 def next_train_ray_count(n_rays: int, n_samples: int, target_samples: int, max_rays: int) -> int:
