@@ -159,7 +159,7 @@ def test_sigterm_during_training_writes_the_checkpoint_and_exits_143(tmp_path):
 
 
 def test_checkpoints_and_cache_files_follow_the_umask(tmp_path):
-    from sparsecraft.scene.synthetic import _save_npz
+    from sparsecraft.scene.synthetic.cache import _save_npz
 
     previous = os.umask(0o027)
     try:

@@ -184,7 +184,7 @@ class SparseCraftSystem(L.LightningModule):
         return cos_anneal(self.global_step, end)
 
     # ----------------------------------------------------------- training
-    def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor | None:
+    def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
         step = self.global_step
         weights = self.losses.at(step)
         generator = step_generator(self.seed, step, TRAINING_STREAM)
@@ -250,9 +250,9 @@ class SparseCraftSystem(L.LightningModule):
         return loss
 
     def skip_nonfinite_step(self, what: str) -> None:
-        """Count a skipped step (training_step returns None: no backward, and the optimiser step that
-        Lightning still makes, counted in global_step, has no gradient to apply); stop with
-        NonFiniteError after ``max_nonfinite_steps`` in a row."""
+        """Count a skipped step (on_before_optimizer_step has dropped its gradients, so the optimiser step
+        Lightning still makes, counted in global_step, changes nothing); stop with NonFiniteError after
+        ``max_nonfinite_steps`` in a row."""
         self.nonfinite_streak += 1
         self.skipped_steps += 1
         step = self.global_step
@@ -276,7 +276,7 @@ class SparseCraftSystem(L.LightningModule):
         gradients = [
             p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None
         ]
-        if not gradients:  # training_step skipped this step: Lightning still calls the optimiser
+        if not gradients:  # a loss that reaches no parameter: nothing to test or apply
             return
         if all_finite(gradients):
             self.nonfinite_streak = 0

@@ -52,7 +52,7 @@ from sparsecraft.scene.synthetic.tracer import (
 )
 
 # Every public name of the former single module, so that imports from sparsecraft.scene.synthetic keep
-# working; _save_npz is imported by a test of the cache files' mode.
+# working.
 __all__ = [
     "CAMERA_DISTANCE",
     "CODE_VERSION",
@@ -74,7 +74,6 @@ __all__ = [
     "Part",
     "SyntheticModel",
     "Texture",
-    "_save_npz",
     "background",
     "camera_layout",
     "exact_sdf_mesh",
