@@ -71,9 +71,9 @@ def sgbm_cues(scene, views):
     import numpy as np
 
     from sparsecraft.mvs.cues import MVSCues, clean_cloud
+    from sparsecraft.mvs.dense import select_sources, sphere_depth_range, to_gray
     from sparsecraft.mvs.fusion import fuse_depth_maps
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
-    from sparsecraft.mvs.planesweep import select_sources, sphere_depth_range, to_gray
     from sparsecraft.scene.cameras import invert_rigid
 
     scene = scene.select(list(range(scene.num_views)) if views is None else views)

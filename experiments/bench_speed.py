@@ -139,7 +139,7 @@ def in_process_steps_per_s(overrides: list[str], warmup: int, measured: int) -> 
 
 def render_seconds(model, scene, height: int, width: int, chunk: int, termination: float | None) -> float:
     """Wall time of one evaluation render of the first view of ``scene`` at height x width."""
-    from sparsecraft.mvs.planesweep import resized_intrinsics
+    from sparsecraft.mvs.dense import resized_intrinsics
     from sparsecraft.scene.cameras import image_rays
 
     intrinsics = resized_intrinsics(scene.intrinsics[0], (height, width), (scene.height, scene.width))

@@ -14,6 +14,7 @@ from analytic_scenes import plane_cloud_errors, render_plane_scene
 from sparsecraft.errors import MVSError
 from sparsecraft.eval.cue_quality import surface_metrics
 from sparsecraft.mvs import PatchMatchConfig, extract_cues
+from sparsecraft.mvs.dense import slanted_window_ncc, window_corners
 from sparsecraft.mvs.patchmatch import (
     _SourceDepths,
     face_camera,
@@ -22,7 +23,6 @@ from sparsecraft.mvs.patchmatch import (
     random_normals,
     reprojection_error,
 )
-from sparsecraft.mvs.planesweep import slanted_window_ncc, window_corners
 from sparsecraft.scene.splits import NAMED_SPLITS
 
 

@@ -11,9 +11,9 @@ import torch.nn.functional as F
 
 from analytic_scenes import plane_cloud_errors, render_plane_scene
 from sparsecraft.mvs import PlaneSweepConfig, extract_cues
+from sparsecraft.mvs.dense import box_filter, select_sources, sphere_depth_range
 from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
 from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
-from sparsecraft.mvs.planesweep import box_filter, select_sources, sphere_depth_range
 from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid
 
 

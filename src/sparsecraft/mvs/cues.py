@@ -25,9 +25,10 @@ import torch
 from sparsecraft.errors import ConfigError, MVSError, OutputError
 from sparsecraft.mvs.cloud import MVSCues
 from sparsecraft.mvs.colmap_backends import ColmapDenseConfig, ColmapSparseConfig, colmap_dense, colmap_sparse
+from sparsecraft.mvs.dense import viewing_angles
 from sparsecraft.mvs.file_backend import FileConfig, cues_from_file
 from sparsecraft.mvs.patchmatch import PatchMatchConfig, run_patchmatch
-from sparsecraft.mvs.planesweep import PlaneSweepConfig, run_planesweep, viewing_angles
+from sparsecraft.mvs.planesweep import PlaneSweepConfig, run_planesweep
 from sparsecraft.scene.io import atomic_write_bytes
 
 if TYPE_CHECKING:
@@ -226,8 +227,8 @@ def _check_count(cues: MVSCues, cfg: MVSConfig, scene: Scene) -> MVSCues:
 # ---------------------------------------------------------------------------------------------- cache
 # The sources whose edits can change a cached cloud.
 _BACKEND_SOURCES = (
-    "cues.py", "cloud.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py", "colmap_backends.py",
-    "file_backend.py", "ply.py",
+    "cues.py", "cloud.py", "dense.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py",
+    "colmap_backends.py", "file_backend.py", "ply.py",
 )  # fmt: skip
 
 

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from sparsecraft.errors import MVSError
-from sparsecraft.mvs.planesweep import (
+from sparsecraft.mvs.dense import (
     DenseStereoConfig,
     fused_cloud,
     reference_windows,
