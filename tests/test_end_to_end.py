@@ -152,3 +152,33 @@ def test_bad_input_gives_one_line_error_and_nonzero_exit(tmp_path):
     assert result.returncode != 0
     lines = [line for line in result.stderr.splitlines() if "sparsecraft: error" in line]
     assert len(lines) == 1 and "missing" in lines[0]
+
+
+@pytest.mark.slow
+def test_fit_false_evaluates_the_trained_checkpoint(finished_tiny_run, tmp_path):
+    # A finished run evaluated again without training (fit=false) must score its trained weights, at
+    # the step they were trained to, not the freshly initialised network trainer.test alone would use.
+    import shutil
+
+    run_dir = tmp_path / "again"
+    shutil.copytree(finished_tiny_run, run_dir)
+    (run_dir / "metrics.json").unlink()
+    shutil.rmtree(run_dir / "renders")
+    cache = finished_tiny_run.parent / "cache"
+    result = run_command(run_dir, cache, "trainer.max_steps=60", "fit=false").communicate(timeout=600)[0]
+    assert "evaluating" in result and "without training" in result, result[-2000:]
+    trained = json.loads((finished_tiny_run / "metrics.json").read_text())
+    again = json.loads((run_dir / "metrics.json").read_text())
+    assert again["global_step"] == trained["global_step"] == 60
+    assert abs(again["test/psnr"] - trained["test/psnr"]) < 0.05, (again["test/psnr"], trained["test/psnr"])
+    assert abs(again["mesh/overall"] - trained["mesh/overall"]) <= 0.05 * trained["mesh/overall"]
+
+
+def test_fit_false_without_a_checkpoint_names_it(tmp_path):
+    process = run_command(tmp_path / "empty", tmp_path / "cache", "fit=false")
+    output = process.communicate(timeout=300)[0]
+    assert process.returncode == 2
+    last_line = output.strip().splitlines()[-1]
+    assert last_line.startswith("sparsecraft: error: fit=false evaluates the run's checkpoint"), last_line
+    assert str(tmp_path / "empty" / "checkpoints" / "last.ckpt") in last_line
+    assert "Traceback" not in output

@@ -320,7 +320,9 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
         output_dir / "scene.json", {"scene_to_world": scene_to_world, "name": datamodule.train_scene.name}
     )
     checkpoint = str(last) if cfg.resume and last.exists() else None
-    if checkpoint:
+    if not cfg.fit and (cfg.test or cfg.export_mesh):
+        load_trained_weights(system, checkpoint, last)
+    elif checkpoint:
         log.info("resuming from %s", checkpoint)
     timings = {"time/setup_s": time.time() - started}
     if cfg.fit:
@@ -332,7 +334,7 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
         if trainer.interrupted:  # Lightning turns Ctrl-C into a graceful end of fit
             raise interrupted(trainer, last, "SIGINT", save=True)
         timings["time/fit_s"] = time.time() - fit_started
-    metrics: dict = {"global_step": int(trainer.global_step)}
+    metrics: dict = {"global_step": system.trained_steps}
     if cfg.test:
         test_started = time.time()
         try:
@@ -370,6 +372,21 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     write_json_atomic(output_dir / "metrics.json", metrics)
     print_summary(metrics, output_dir)
     return metrics
+
+
+def load_trained_weights(system: SparseCraftSystem, checkpoint: str | None, last: Path) -> None:
+    """fit=false: the run evaluates (tests, exports) the weights of its folder's checkpoint, which
+    ``trainer.test`` alone would not load, so it loads them here, with the step the schedules read."""
+    if checkpoint is None:
+        reason = "resume=false" if last.exists() else "there is none"
+        raise ConfigError(
+            f"fit=false evaluates the run's checkpoint {last}, but {reason}: point hydra.run.dir at a "
+            "trained run (with resume=true), or train it (fit=true)"
+        )
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    system.on_load_checkpoint(state)
+    system.load_state_dict(state["state_dict"])
+    log.info("evaluating %s (step %d) without training", checkpoint, system.trained_steps)
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")

@@ -158,6 +158,9 @@ class SparseCraftSystem(L.LightningModule):
         self.ray_sampler = None
         self.taylor_pool = None
         self.test_results: list[dict] = []
+        # The step of the last checkpoint loaded: what the schedules read when a run only evaluates one
+        # (fit=false), where the trainer's own step stays 0.
+        self.restored_step = 0
 
     # ------------------------------------------------------------- wiring
     def setup(self, stage: str) -> None:
@@ -179,9 +182,14 @@ class SparseCraftSystem(L.LightningModule):
             per_ray += self.model.background_samples
         return self.rays.initial_rays * per_ray
 
+    @property
+    def trained_steps(self) -> int:
+        """The optimiser steps behind the weights: the trainer's, or a loaded checkpoint's."""
+        return max(int(self.global_step), self.restored_step)
+
     def current_cos_anneal_ratio(self) -> float:
         end = self.cos_anneal_steps if self.cos_anneal_steps is not None else self.trainer.max_steps
-        return cos_anneal(self.global_step, end)
+        return cos_anneal(self.trained_steps, end)
 
     # ----------------------------------------------------------- training
     def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
@@ -347,8 +355,8 @@ class SparseCraftSystem(L.LightningModule):
         bad = int((~torch.isfinite(out.rgb)).any(dim=-1).sum())
         if bad:
             raise NonFiniteError(
-                f"view {scene.names[index]}: {bad} rendered pixels are non-finite at step {self.global_step} "
-                "(the network diverged); lower system.optimizer.lr"
+                f"view {scene.names[index]}: {bad} rendered pixels are non-finite at step "
+                f"{self.trained_steps} (the network diverged); lower system.optimizer.lr"
             )
         out.rgb = out.rgb.clamp(0, 1)
         out.gt = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
@@ -409,6 +417,7 @@ class SparseCraftSystem(L.LightningModule):
 
     # -------------------------------------------------------- optimiser
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.restored_step = int(checkpoint.get("global_step", 0))
         # Called before the optimiser exists: its parameters, in order, are those of parameter_groups.
         parameters = [p for group in self.parameter_groups() for p in group["params"]]
         for optimizer_state in checkpoint.get("optimizer_states", []):

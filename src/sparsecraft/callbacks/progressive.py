@@ -70,11 +70,13 @@ class ProgressiveSchedule(L.Callback):
         self.apply(trainer, pl_module)
 
     def on_validation_start(self, trainer: L.Trainer, pl_module: SparseCraftSystem) -> None:
-        # Evaluation after a resume (or test without fit) must see the levels of the current step.
+        # Evaluation after a resume, or of a checkpoint without training (fit=false, where the trainer's
+        # step is 0), must see the levels of the step the weights were trained to.
+        step = pl_module.trained_steps
         pl_module.model.set_progress(
-            self.sdf_levels(trainer.global_step),
-            None if self.background_levels is None else self.background_levels(trainer.global_step),
-            self.eps_at(trainer.global_step),
+            self.sdf_levels(step),
+            None if self.background_levels is None else self.background_levels(step),
+            self.eps_at(step),
         )
 
     on_test_start = on_validation_start
