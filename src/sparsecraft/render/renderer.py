@@ -122,7 +122,8 @@ def render_rays(
     """
     n_rays = origins.shape[0]
     device, dtype = origins.device, origins.dtype
-    alpha_fn = get_opacity_model(opacity_model)  # fail on a bad name before any work
+    # get_opacity_model fails on a bad name before any work.
+    shader = SurfaceShader(sdf_fn, color_fn, get_opacity_model(opacity_model), inv_s, cos_anneal_ratio)
     bundle = RayBundle(origins, directions)
     t_near, t_far, hit = ray_aabb_intersect(origins, directions, radius)
     samples = march_rays(
@@ -141,14 +142,13 @@ def render_rays(
     sample_colours: dict[str, torch.Tensor] = {}
     if n_fg > 0 and termination_threshold is not None:
         shaded = shade_in_waves(
-            samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio,
-            termination_threshold, wave_steps, max_shaded_samples,
-        )  # fmt: skip
+            samples, bundle, shader, termination_threshold, wave_steps, max_shaded_samples
+        )
         rgb_foreground, opacity, depth, normal, n_fg = shaded
         sdf = gradients = alpha = weights = None
         ray_indices = samples.ray_indices.new_zeros(0)
     elif n_fg > 0:
-        shaded = shade_samples(samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio)
+        shaded = shade_samples(samples, bundle, shader)
         sdf, gradients, alpha, weights = shaded.sdf, shaded.gradients, shaded.alpha, shaded.weights
         rgb_foreground, opacity, depth = shaded.rgb, shaded.opacity, shaded.depth
         normal = F.normalize(shaded.normal_sum, dim=-1, eps=1e-12)
@@ -201,6 +201,18 @@ def render_rays(
     )
 
 
+@dataclass(frozen=True)
+class SurfaceShader:
+    """What turns foreground samples into colour: the SDF and colour fields, the opacity model, and the
+    opacity's sharpness ``inv_s`` and cos-anneal ratio."""
+
+    sdf_fn: SdfFn
+    color_fn: ColorFn
+    alpha_fn: OpacityModel
+    inv_s: torch.Tensor | float
+    cos_anneal_ratio: float
+
+
 @dataclass
 class ShadedSamples:
     """Per sample (S,): sdf, gradients (S, 3), alpha, weights, colours (the colour function's dict);
@@ -218,14 +230,7 @@ class ShadedSamples:
 
 
 def shade_samples(
-    samples: RaySamples,
-    bundle: RayBundle,
-    sdf_fn: SdfFn,
-    color_fn: ColorFn,
-    alpha_fn: OpacityModel,
-    inv_s: torch.Tensor | float,
-    cos_anneal_ratio: float,
-    carried: torch.Tensor | None = None,
+    samples: RaySamples, bundle: RayBundle, shader: SurfaceShader, carried: torch.Tensor | None = None
 ) -> ShadedSamples:
     """Fields, opacity and compositing of packed samples (sorted by ray, a ray's samples in order).
 
@@ -234,15 +239,15 @@ def shade_samples(
     """
     n_rays, rays = samples.n_rays, samples.ray_indices
     directions = samples.directions(bundle)
-    sdf, gradients, features = sdf_fn(samples.positions(bundle))
+    sdf, gradients, features = shader.sdf_fn(samples.positions(bundle))
     sdf = sdf.reshape(-1)
     normals = F.normalize(gradients, dim=-1, eps=1e-12)
     cos = (directions * normals).sum(dim=-1)
-    alpha = alpha_fn(sdf, cos, samples.deltas, inv_s, cos_anneal_ratio)
+    alpha = shader.alpha_fn(sdf, cos, samples.deltas, shader.inv_s, shader.cos_anneal_ratio)
     weights, _ = transmittance_weights(alpha, rays, n_rays)
     if carried is not None:
         weights = weights * carried[rays]
-    colours = color_fn(features, directions, normals)
+    colours = shader.color_fn(features, directions, normals)
     return ShadedSamples(
         sdf=sdf,
         gradients=gradients,
@@ -260,11 +265,7 @@ def shade_samples(
 def shade_in_waves(
     samples: RaySamples,
     bundle: RayBundle,
-    sdf_fn: SdfFn,
-    color_fn: ColorFn,
-    alpha_fn: OpacityModel,
-    inv_s: torch.Tensor | float,
-    cos_anneal_ratio: float,
+    shader: SurfaceShader,
     threshold: float,
     wave_steps: int,
     max_samples: int | None = None,
@@ -310,9 +311,7 @@ def shade_in_waves(
                 samples.t_ends[part_indices],
                 n_rays,
             )
-            part = shade_samples(
-                part_samples, bundle, sdf_fn, color_fn, alpha_fn, inv_s, cos_anneal_ratio, carried
-            )
+            part = shade_samples(part_samples, bundle, shader, carried)
             rgb += part.rgb
             opacity += part.opacity
             depth += part.depth
