@@ -72,6 +72,9 @@ def test_experiment_fits_two_steps_tests_and_exports_in_process(
     with_cues = bool(bare.get("mvs")) and "_target_" in bare.mvs
     if not with_cues:  # e.g. demo_24view: mvs=none, no key to set
         overrides = [override for override in overrides if not override.startswith("mvs.")]
+    elif bare.mvs._target_.endswith("PatchMatchConfig"):
+        # Tiny sweeps: the stereo's accuracy has its own tests; here the cues only have to flow.
+        overrides += ["+mvs.iterations=2", "+mvs.fine_iterations=1", "+mvs.geometric_iterations=0"]
     cfg = run_config(overrides)
 
     L.seed_everything(0)

@@ -659,3 +659,54 @@ def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
     assert (terminated.opacity - full.opacity).abs().max() <= threshold + 1e-6
     # The grid keeps a band at the front and one at the back of the sphere; the back one is never shaded.
     assert terminated.num_samples_foreground < 0.6 * full.num_samples_foreground
+
+
+class _SphereField(torch.nn.Module):
+    """The exact sphere as a stand-in for the SDF field (what SparseCraftModel calls of it)."""
+
+    fd_eps = None
+
+    def sdf_gradient_feature(self, points: torch.Tensor):
+        return sphere_sdf(points)
+
+    def sdf(self, points: torch.Tensor) -> torch.Tensor:
+        return sphere_sdf(points)[0]
+
+    def set_active_levels(self, levels: int) -> None:
+        pass
+
+
+class _ConstantRadiance(torch.nn.Module):
+    def forward(self, feature, directions, normals) -> dict:
+        return constant_colour(feature, directions, normals)
+
+
+def _sphere_model(eval_samples: int | None):
+    from sparsecraft.model import SparseCraftModel
+
+    model = SparseCraftModel(
+        _SphereField(), _ConstantRadiance(), OccupancyGrid(radius=1.0, resolution=8),
+        num_samples_per_ray=48, variance_init=math.log(2000.0) / 10.0, eval_num_samples_per_ray=eval_samples,
+    )  # fmt: skip
+    return model.eval()
+
+
+def test_evaluation_renders_march_at_their_own_density_and_training_keeps_its_own():
+    origins, directions = camera_rays(16)
+    t_hit, discriminant = sphere_entry(origins, directions)
+    clear_hit = discriminant > 0.01
+    errors, train_samples = {}, {}
+    for eval_samples in (None, 1024):
+        model = _sphere_model(eval_samples)
+        image = model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
+        errors[eval_samples] = (image.depth - t_hit)[clear_hit].abs().max().item()
+        train = model.render(
+            origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3), stratified=False
+        )
+        train_samples[eval_samples] = train.num_samples_foreground
+    # 48 samples across the diagonal put one or two samples in the opacity band: the depth is off by a
+    # good part of the 0.072 step; at 1024 it is within the fine step.
+    assert errors[None] > 0.01 and errors[1024] < 3e-3, errors
+    assert train_samples[None] == train_samples[1024]
+    with pytest.raises(ConfigError, match="model.eval_num_samples_per_ray"):
+        _sphere_model(0)

@@ -33,6 +33,8 @@ from sparsecraft.scene.io import atomic_write_text, stale_temporaries
 from sparsecraft.threads import cpu_threads
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import lightning as L
     from hydra.conf import HydraConf
 
@@ -48,9 +50,10 @@ def write_json_atomic(path: Path, payload: dict) -> None:
 
 
 def model_identity(model: dict) -> dict:
-    """The model config without what a checkpoint does not depend on: the hash grids' backends and
-    tcnn precision (every backend loads the others' tables) and the device hint."""
-    identity = dict(model)
+    """The model config without what a checkpoint does not depend on: the evaluation render settings
+    (``eval_*``), the hash grids' backends and tcnn precision (every backend loads the others' tables)
+    and the device hint."""
+    identity = {key: value for key, value in model.items() if not key.startswith("eval_")}
     for name in HASH_GRID_FIELDS:
         if isinstance(identity.get(name), dict):
             identity[name] = {
@@ -294,7 +297,6 @@ def interrupted(trainer: L.Trainer, last: Path, signal_name: str, save: bool) ->
 
 def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     import lightning as L
-    from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     from sparsecraft.callbacks.checkpoint_io import check_checkpoint
 
@@ -302,6 +304,13 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     output_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(output_dir)
     last = output_dir / "checkpoints" / "last.ckpt"
+    evaluates_only = not cfg.fit and bool(cfg.test or cfg.export_mesh)
+    if evaluates_only and not (cfg.resume and last.exists()):
+        reason = "resume=false" if last.exists() else "there is none"
+        raise ConfigError(
+            f"fit=false evaluates the run's checkpoint {last}, but {reason}: point hydra.run.dir at a "
+            "trained run (with resume=true), or train it (fit=true)"
+        )
     device = run_device(cfg.trainer.get("accelerator", "auto"))
     for note in resolve_for_device(cfg, device):
         log.info(note)
@@ -320,29 +329,19 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
         output_dir / "scene.json", {"scene_to_world": scene_to_world, "name": datamodule.train_scene.name}
     )
     checkpoint = str(last) if cfg.resume and last.exists() else None
-    if not cfg.fit and (cfg.test or cfg.export_mesh):
-        load_trained_weights(system, checkpoint, last)
+    if evaluates_only:
+        load_trained_weights(system, last)
     elif checkpoint:
         log.info("resuming from %s", checkpoint)
     timings = {"time/setup_s": time.time() - started}
     if cfg.fit:
         fit_started = time.time()
-        try:
-            trainer.fit(system, datamodule=datamodule, ckpt_path=checkpoint)
-        except SIGTERMException:
-            raise interrupted(trainer, last, "SIGTERM", save=True) from None
-        if trainer.interrupted:  # Lightning turns Ctrl-C into a graceful end of fit
-            raise interrupted(trainer, last, "SIGINT", save=True)
+        run_stage(trainer, last, True, trainer.fit, system, datamodule=datamodule, ckpt_path=checkpoint)
         timings["time/fit_s"] = time.time() - fit_started
     metrics: dict = {"global_step": system.trained_steps}
     if cfg.test:
         test_started = time.time()
-        try:
-            trainer.test(system, datamodule=datamodule, verbose=False)
-        except SIGTERMException:
-            raise interrupted(trainer, last, "SIGTERM", save=False) from None
-        if trainer.interrupted:
-            raise interrupted(trainer, last, "SIGINT", save=False)
+        run_stage(trainer, last, False, trainer.test, system, datamodule=datamodule, verbose=False)
         metrics.update(system.test_summary())
         timings["time/test_s"] = time.time() - test_started
     exporter = callbacks.get("mesh_export")
@@ -374,15 +373,24 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     return metrics
 
 
-def load_trained_weights(system: SparseCraftSystem, checkpoint: str | None, last: Path) -> None:
+def run_stage(
+    trainer: L.Trainer, last: Path, save: bool, stage: Callable[..., object], *args: Any, **kwargs: Any
+) -> None:
+    """``stage(*args, **kwargs)``, a Lightning stage (``trainer.fit`` or ``trainer.test``); SIGTERM or
+    Ctrl-C during it ends the run with one line, after writing ``last`` when ``save`` (training)."""
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    try:
+        stage(*args, **kwargs)
+    except SIGTERMException:
+        raise interrupted(trainer, last, "SIGTERM", save=save) from None
+    if trainer.interrupted:  # Lightning turns Ctrl-C into a graceful end of the stage
+        raise interrupted(trainer, last, "SIGINT", save=save)
+
+
+def load_trained_weights(system: SparseCraftSystem, checkpoint: Path) -> None:
     """fit=false: the run evaluates (tests, exports) the weights of its folder's checkpoint, which
     ``trainer.test`` alone would not load, so it loads them here, with the step the schedules read."""
-    if checkpoint is None:
-        reason = "resume=false" if last.exists() else "there is none"
-        raise ConfigError(
-            f"fit=false evaluates the run's checkpoint {last}, but {reason}: point hydra.run.dir at a "
-            "trained run (with resume=true), or train it (fit=true)"
-        )
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     system.on_load_checkpoint(state)
     system.load_state_dict(state["state_dict"])

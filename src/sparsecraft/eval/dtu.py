@@ -197,16 +197,22 @@ def load_ground_plane(path: str | os.PathLike[str]) -> np.ndarray:
     return plane
 
 
-def load_points(path: str | os.PathLike[str]) -> np.ndarray:
-    """Vertices of a PLY (or any trimesh-readable) point cloud or mesh, (N, 3) float64."""
-    path = Path(path)
+def _load_geometry(path: Path, what: str) -> trimesh.Trimesh | trimesh.PointCloud:
+    """A trimesh-readable file as one mesh or cloud (a scene's parts concatenated); EvaluationError
+    naming the file and ``what`` it was read as when it cannot be read."""
     try:
         loaded = trimesh.load(str(path), process=False)
     except (ValueError, OSError, KeyError, IndexError) as error:
-        raise EvaluationError(f"{path}: cannot be read as a point cloud ({error})") from error
+        raise EvaluationError(f"{path}: cannot be read as {what} ({error})") from error
     if isinstance(loaded, trimesh.Scene):
         loaded = loaded.dump(concatenate=True)
-    vertices = getattr(loaded, "vertices", None)
+    return loaded
+
+
+def load_points(path: str | os.PathLike[str]) -> np.ndarray:
+    """Vertices of a PLY (or any trimesh-readable) point cloud or mesh, (N, 3) float64."""
+    path = Path(path)
+    vertices = getattr(_load_geometry(path, "a point cloud"), "vertices", None)
     if vertices is None or len(vertices) == 0:
         raise EvaluationError(f"{path}: holds no points")
     return np.asarray(vertices, dtype=np.float64)
@@ -260,14 +266,7 @@ def dtu_scores(
 
 def _prediction_points(prediction: Prediction, density: float) -> np.ndarray:
     if isinstance(prediction, (str, os.PathLike)):
-        path = Path(prediction)
-        try:
-            loaded = trimesh.load(str(path), process=False)
-        except (ValueError, OSError, KeyError, IndexError) as error:
-            raise EvaluationError(f"{path}: cannot be read as a mesh ({error})") from error
-        if isinstance(loaded, trimesh.Scene):
-            loaded = loaded.dump(concatenate=True)
-        prediction = loaded
+        prediction = _load_geometry(Path(prediction), "a mesh")
     if isinstance(prediction, trimesh.Trimesh):
         return sample_mesh_dtu(prediction.vertices, prediction.faces, density)
     if isinstance(prediction, trimesh.PointCloud):
