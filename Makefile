@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)"
 	$(PY) -m pip install -q -e ".[dev]"
-	$(PY) -m sparsecraft.fields.fused_cpu || echo "(the pure-torch hash grid will be used)"
+	$(PY) -m sparsecraft.build_extensions || echo "(the pure-torch hash grid and stereo scoring will be used)"
 	$(MAKE) --no-print-directory fetch-lpips-weights || echo "warning: no LPIPS weights (make lpips-weights retries)"
 	touch $(STAMP)
 

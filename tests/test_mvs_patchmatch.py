@@ -163,3 +163,40 @@ def test_patchmatch_on_the_synthetic_scene_at_the_nvs_positions(split, width, he
     assert metrics["median"] <= 0.005
     assert metrics["p90"] <= 0.02
     assert metrics["normal_median_deg"] <= 10.0
+
+
+def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypatch):
+    # The extension must compute the torch reference's function on the windows PatchMatch really scores
+    # (slanted planes, sources at a 35-degree baseline, windows leaving the image), plus planes behind
+    # the camera.
+    import sparsecraft.mvs.patchmatch as patchmatch
+    from sparsecraft.mvs.dense import ncc_extension, slanted_window_ncc_torch
+
+    if ncc_extension() is None:
+        pytest.skip("the C++ ZNCC cannot be built here (no compiler): the torch function is used")
+    calls = []
+
+    def recording(*args):
+        calls.append(args)
+        return slanted_window_ncc_torch(*args)
+
+    monkeypatch.setattr(patchmatch, "slanted_window_ncc", recording)
+    scene = render_plane_scene([0.6, 0.0, -0.8], size=(64, 48), azimuths=(-17.5, 0.0, 17.5))
+    config = PatchMatchConfig(
+        min_points=1, num_threads=1, iterations=1, fine_iterations=1, geometric_iterations=0
+    )
+    extract_cues(scene, None, config)
+    assert len(calls) >= 6
+    *head, inverse_depth, corners = calls[-1]
+    behind = (*head, -inverse_depth, corners)
+    for args in calls[:: len(calls) // 6]:
+        expected = slanted_window_ncc_torch(*args)
+        scores = slanted_window_ncc(*args)
+        assert scores.shape == expected.shape and scores.dtype == torch.float32
+        scored = expected > -1
+        # Windows whose corner sits within rounding of the half-pixel margin may flip; no others.
+        assert (scored != (scores > -1)).float().mean() < 1e-3
+        both = scored & (scores > -1)
+        assert both.float().mean() > 0.3
+        assert (scores[both] - expected[both]).abs().max() < 1e-4
+    assert (slanted_window_ncc_torch(*behind) == -1).all() and (slanted_window_ncc(*behind) == -1).all()

@@ -7,57 +7,41 @@ is allowed to use. Values and gradients equal the torch encoder's to float round
 
 The extension is compiled on first use with ``torch.utils.cpp_extension.load`` (about a minute; needs a
 C++ compiler) and cached under ``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``), so later
-runs load it in a fraction of a second. ``python -m sparsecraft.fields.fused_cpu`` builds it ahead of
+runs load it in a fraction of a second. ``python -m sparsecraft.build_extensions`` builds it ahead of
 time (``make install`` does).
 """
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import torch
 
+from sparsecraft.cpp_extensions import load_cpp_extension
 from sparsecraft.fields import fused_triton
 from sparsecraft.fields.hash_grid import HashGrid
 
 SOURCE = Path(__file__).with_name("csrc") / "hash_grid_cpu.cpp"
 EXTENSION_NAME = "sparsecraft_hash_grid_cpu"
-# -ffp-contract=off: the positions x * scale + 0.5 must round as in the torch reference (see the source).
-# -fopenmp: at::parallel_for is an OpenMP pragma in the headers and runs serially without it; the
-# extension then shares the libgomp.so.1 torch has already loaded.
-COMPILE_FLAGS = ["-O3", "-ffp-contract=off", "-fopenmp"]
-LINK_FLAGS = ["-fopenmp"]
 
 
-@functools.lru_cache(maxsize=1)
-def _load() -> tuple[ModuleType | None, str]:
-    try:
-        from torch.utils import cpp_extension
-
-        module = cpp_extension.load(
-            name=EXTENSION_NAME,
-            sources=[str(SOURCE)],
-            extra_cflags=COMPILE_FLAGS,
-            extra_ldflags=LINK_FLAGS,
-            verbose=False,
-        )
-    except Exception as error:  # compiler missing, headers missing, build failure: all mean "not here"
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        return None, f"{type(error).__name__}: {first_line}"
-    return module, ""
+def fused_load() -> tuple[ModuleType | None, str]:
+    """(the compiled extension, "") or (None, why it cannot be built here)."""
+    # -ffp-contract=off (cpp_extensions.COMPILE_FLAGS): the positions x * scale + 0.5 must round as in
+    # the torch reference (see the source).
+    return load_cpp_extension(EXTENSION_NAME, SOURCE)
 
 
 def fused_extension() -> ModuleType | None:
     """The compiled extension, building it on first call; None when it cannot be built here."""
-    return _load()[0]
+    return fused_load()[0]
 
 
 def fused_unavailable_reason() -> str:
     """Why the extension could not be built ('' when it is available)."""
-    return _load()[1]
+    return fused_load()[1]
 
 
 class _FusedEncode(torch.autograd.Function):
@@ -149,17 +133,3 @@ class FusedHashGrid(HashGrid):
         if not self.skip_inactive_levels:
             encoded = encoded * self.level_mask(self.table.dtype)
         return encoded
-
-
-def main() -> int:
-    """Build (or load the cached) extension and say where it stands."""
-    module = fused_extension()
-    if module is None:
-        print(f"fused CPU hash grid: not available ({fused_unavailable_reason()}); the torch encoder is used")
-        return 1
-    print(f"fused CPU hash grid: ready ({module.__file__})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

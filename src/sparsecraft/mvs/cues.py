@@ -228,7 +228,7 @@ def _check_count(cues: MVSCues, cfg: MVSConfig, scene: Scene) -> MVSCues:
 # The sources whose edits can change a cached cloud.
 _BACKEND_SOURCES = (
     "cues.py", "cloud.py", "dense.py", "patchmatch.py", "planesweep.py", "fusion.py", "normals.py",
-    "colmap_backends.py", "file_backend.py", "ply.py",
+    "colmap_backends.py", "file_backend.py", "ply.py", "csrc/slanted_ncc_cpu.cpp",
 )  # fmt: skip
 
 

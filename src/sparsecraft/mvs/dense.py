@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
 
 import torch
 import torch.nn.functional as F
 
+from sparsecraft.cpp_extensions import load_cpp_extension
 from sparsecraft.scene.cameras import pixel_grid
 
 # Windows whose weighted intensity variance is below this (intensities in [0, 1]) carry no texture to match.
@@ -153,7 +156,49 @@ def window_corners(window: int) -> list[int]:
     return [0, last, last * window, window * window - 1]
 
 
+NCC_SOURCE = Path(__file__).with_name("csrc") / "slanted_ncc_cpu.cpp"
+
+
+def ncc_load() -> tuple[ModuleType | None, str]:
+    """The C++ slanted-window ZNCC (``csrc/slanted_ncc_cpu.cpp``), built on first call and cached, or
+    None and why it cannot be built here."""
+    return load_cpp_extension("sparsecraft_slanted_ncc_cpu", NCC_SOURCE)
+
+
+def ncc_extension() -> ModuleType | None:
+    """The compiled ZNCC extension; None where it cannot be built (the torch function is used there)."""
+    return ncc_load()[0]
+
+
 def slanted_window_ncc(
+    weights: torch.Tensor,
+    weighted_ref: torch.Tensor,
+    ref_norm: torch.Tensor,
+    sources: torch.Tensor,
+    projected_rays: torch.Tensor,
+    src_offsets: torch.Tensor,
+    depth_ratio: torch.Tensor,
+    inverse_depth: torch.Tensor,
+    corners: list[int],
+) -> torch.Tensor:
+    """:func:`slanted_window_ncc_torch` (arguments and result), computed by the C++ extension for float32
+    CPU tensors where it is built: one pass per window, none of the torch function's (K, P, Q)
+    intermediates, which bound its speed (measured: experiments/results/mvs.md)."""
+    extension = ncc_extension() if sources.device.type == "cpu" and sources.dtype == torch.float32 else None
+    if extension is None:
+        return slanted_window_ncc_torch(
+            weights, weighted_ref, ref_norm, sources, projected_rays, src_offsets, depth_ratio, inverse_depth,
+            corners,
+        )  # fmt: skip
+    if depth_ratio.dim() == 2:
+        depth_ratio = depth_ratio[None]
+    return extension.slanted_ncc(
+        weights, weighted_ref, ref_norm, sources, projected_rays, src_offsets, depth_ratio, inverse_depth,
+        corners, MIN_WINDOW_VARIANCE, MIN_WINDOW_STD,
+    )  # fmt: skip
+
+
+def slanted_window_ncc_torch(
     weights: torch.Tensor,
     weighted_ref: torch.Tensor,
     ref_norm: torch.Tensor,
