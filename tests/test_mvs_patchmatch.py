@@ -170,7 +170,7 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
     # (slanted planes, sources at a 35-degree baseline, windows leaving the image), plus planes behind
     # the camera.
     import sparsecraft.mvs.patchmatch as patchmatch
-    from sparsecraft.mvs.dense import ncc_extension, slanted_window_ncc_torch
+    from sparsecraft.mvs.dense import ncc_extension
 
     if ncc_extension() is None:
         pytest.skip("the C++ ZNCC cannot be built here (no compiler): the torch function is used")
@@ -178,7 +178,7 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
 
     def recording(*args):
         calls.append(args)
-        return slanted_window_ncc_torch(*args)
+        return slanted_window_ncc(*args, kernel="torch")
 
     monkeypatch.setattr(patchmatch, "slanted_window_ncc", recording)
     scene = render_plane_scene([0.6, 0.0, -0.8], size=(64, 48), azimuths=(-17.5, 0.0, 17.5))
@@ -190,7 +190,7 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
     *head, inverse_depth, corners = calls[-1]
     behind = (*head, -inverse_depth, corners)
     for args in calls[:: len(calls) // 6]:
-        expected = slanted_window_ncc_torch(*args)
+        expected = slanted_window_ncc(*args, kernel="torch")
         scores = slanted_window_ncc(*args)
         assert scores.shape == expected.shape and scores.dtype == torch.float32
         scored = expected > -1
@@ -199,4 +199,5 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
         both = scored & (scores > -1)
         assert both.float().mean() > 0.3
         assert (scores[both] - expected[both]).abs().max() < 1e-4
-    assert (slanted_window_ncc_torch(*behind) == -1).all() and (slanted_window_ncc(*behind) == -1).all()
+    assert (slanted_window_ncc(*behind, kernel="torch") == -1).all()
+    assert (slanted_window_ncc(*behind) == -1).all()

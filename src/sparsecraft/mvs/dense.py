@@ -180,34 +180,7 @@ def slanted_window_ncc(
     depth_ratio: torch.Tensor,
     inverse_depth: torch.Tensor,
     corners: list[int],
-) -> torch.Tensor:
-    """:func:`slanted_window_ncc_torch` (arguments and result), computed by the C++ extension for float32
-    CPU tensors where it is built: one pass per window, none of the torch function's (K, P, Q)
-    intermediates, which bound its speed (measured: experiments/results/mvs.md)."""
-    extension = ncc_extension() if sources.device.type == "cpu" and sources.dtype == torch.float32 else None
-    if extension is None:
-        return slanted_window_ncc_torch(
-            weights, weighted_ref, ref_norm, sources, projected_rays, src_offsets, depth_ratio, inverse_depth,
-            corners,
-        )  # fmt: skip
-    if depth_ratio.dim() == 2:
-        depth_ratio = depth_ratio[None]
-    return extension.slanted_ncc(
-        weights, weighted_ref, ref_norm, sources, projected_rays, src_offsets, depth_ratio, inverse_depth,
-        corners, MIN_WINDOW_VARIANCE, MIN_WINDOW_STD,
-    )  # fmt: skip
-
-
-def slanted_window_ncc_torch(
-    weights: torch.Tensor,
-    weighted_ref: torch.Tensor,
-    ref_norm: torch.Tensor,
-    sources: torch.Tensor,
-    projected_rays: torch.Tensor,
-    src_offsets: torch.Tensor,
-    depth_ratio: torch.Tensor,
-    inverse_depth: torch.Tensor,
-    corners: list[int],
+    kernel: str = "auto",
 ) -> torch.Tensor:
     """ZNCC of reference windows against sources warped through each pixel's own slanted plane, for K
     plane hypotheses at once (few large tensor operations: many small ones stall on busy CPUs).
@@ -222,7 +195,20 @@ def slanted_window_ncc_torch(
     inverse_depth: (K, P); corners: the window's corner sample indices (a plane maps the square window to a
     convex quadrilateral, so its corners decide whether it stays inside).
     Returns (S, K, P), -1 where a window leaves a source or crosses behind a camera.
+    kernel: "auto" computes float32 CPU tensors with the C++ extension where it is built (one pass per
+    window, none of the (K, P, Q) intermediates below, which bound this function's speed: PatchMatch
+    1.76x faster end to end), "torch" always with the torch operations, the reference.
     """
+    if kernel not in ("auto", "torch"):
+        raise ValueError(f"slanted_window_ncc: kernel must be 'auto' or 'torch', got {kernel!r}")
+    on_cpu = sources.device.type == "cpu" and sources.dtype == torch.float32
+    extension = ncc_extension() if kernel == "auto" and on_cpu else None
+    if extension is not None:
+        return extension.slanted_ncc(
+            weights, weighted_ref, ref_norm, sources, projected_rays, src_offsets,
+            depth_ratio[None] if depth_ratio.dim() == 2 else depth_ratio, inverse_depth, corners,
+            MIN_WINDOW_VARIANCE, MIN_WINDOW_STD,
+        )  # fmt: skip
     num_src, src_h, src_w = sources.shape
     num_hyp, num_pix = inverse_depth.shape
     samples = weights.shape[1]
