@@ -423,3 +423,16 @@ def test_written_files_follow_the_umask(tmp_path, umask):
         os.umask(previous)
     for path in paths:
         assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask, path
+
+
+def test_the_commands_end_bad_input_with_one_line_naming_themselves(capsys):
+    # Every command's error line says which command it is, as the run's "sparsecraft: error:" does.
+    from sparsecraft.mvs.__main__ import main as mvs_main
+    from sparsecraft.prepare import main as prepare_main
+
+    assert prepare_main(["images=photos"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("sparsecraft.prepare: error: missing out=DIR"), line
+    assert mvs_main(["colour=1"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("sparsecraft.mvs: error: "), line

@@ -299,7 +299,7 @@ def test_a_folder_without_usable_runs_exits_2_naming_it(tmp_path, capsys):
     make_run(full, "run", {"dtu/overall": 1.0}, scan=24)
     assert report.main([str(full), str(empty), "--table", "dtu_recon"]) == 2
     error = capsys.readouterr().err.strip()
-    assert error.startswith("sparsecraft: error:") and str(empty) in error and "dtu/overall" in error
+    assert error.startswith("sparsecraft.report: error:") and str(empty) in error and "dtu/overall" in error
     assert len(error.splitlines()) == 1
 
 

@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             num_threads=int(threads),
         )  # fmt: skip
     except SparseCraftError as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"sparsecraft.prepare: error: {error}", file=sys.stderr)
         return 2
     print(f"COLMAP model written to {model_dir}; images in {Path(options['out']) / 'images'}")
     return 0

@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         _write_json(out / f"{stem}.json", summary)
     except SparseCraftError as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"sparsecraft.mvs: error: {error}", file=sys.stderr)
         return 2
     source = "from the cache" if cues.from_cache else f"in {cues.info.get('seconds', 0.0):.1f} s"
     print(f"{scene.name}: {len(cues)} {cfg.backend} points from views {cues.view_ids} {source} -> {ply_path}")

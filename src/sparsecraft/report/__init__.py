@@ -75,7 +75,7 @@ def report_table(table: str, folders: list[Path], out: Path | None) -> int:
         if out is not None:
             write_table(result, out)
     except SparseCraftError as error:
-        print(f"sparsecraft: error: {error}".replace("\n", " "), file=sys.stderr)
+        print(f"sparsecraft.report: error: {error}".replace("\n", " "), file=sys.stderr)
         return 2
     return 0
 
