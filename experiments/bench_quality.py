@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
+from results_files import kept_sections
 
 from sparsecraft.scene.io import atomic_write_text
 from sparsecraft.scene.splits import test_views
@@ -214,17 +215,6 @@ def markdown(rows: list[dict], machine: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def kept_sections(path: Path, written: str) -> str:
-    """The ``## `` sections of the results file at ``path`` that this script does not write (experiments
-    recorded by hand, e.g. what moves a case's PSNR), so that a re-run keeps them after its tables."""
-    if not path.exists():
-        return ""
-    own = {line for line in written.splitlines() if line.startswith("## ")}
-    parts = path.read_text().split("\n## ")[1:]
-    kept = ["## " + part.rstrip("\n") + "\n" for part in parts if "## " + part.splitlines()[0] not in own]
-    return "".join("\n" + part for part in kept)
-
-
 def main(argv: list[str]) -> int:
     chosen = argv or list(CASES)
     unknown = [name for name in chosen if name not in CASES]
@@ -246,7 +236,9 @@ def main(argv: list[str]) -> int:
         ordered = [rows[name] for name in CASES if name in rows]
         atomic_write_text(path, json.dumps({"machine": machine, "runs": ordered}, indent=2))
         written = markdown(ordered, machine)
-        atomic_write_text(RESULTS / "quality.md", written + kept_sections(RESULTS / "quality.md", written))
+        report = RESULTS / "quality.md"
+        previous = report.read_text() if report.exists() else ""
+        atomic_write_text(report, written + kept_sections(previous, written))
     print((RESULTS / "quality.md").read_text())
     return 0
 

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from benchmark_runs import run_command
+from results_files import kept_sections
 
 from sparsecraft.scene.io import atomic_write_text
 
@@ -454,12 +455,9 @@ def main(argv: list[str]) -> int:
         parts += ["", "## Evaluation", ""]
         parts.append(table(results["eval"], ["what", "before_s", "now_s", "speed_up", "note"]))
     markdown = "\n".join(parts) + "\n"
-    import memory_estimate  # experiments/, the script's folder
-
     previous = (RESULTS / "speed.md").read_text() if (RESULTS / "speed.md").exists() else ""
-    kept = memory_estimate.section_of(previous)  # written by memory_estimate.py: kept as it is
-    if kept:
-        markdown = memory_estimate.replace_section(markdown, kept)
+    # The Memory section is memory_estimate.py's: kept as it is.
+    markdown += kept_sections(previous, markdown)
     atomic_write_text(RESULTS / "speed.md", markdown)
     print(markdown)
     return 0
