@@ -316,9 +316,10 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
         log.info(note)
     configure_matmul_precision(device)
     resolved = OmegaConf.to_container(cfg, resolve=True)
+    saved_state = None
     if cfg.resume and last.exists():
         check_resumable(output_dir, resolved)
-        check_checkpoint(last)
+        saved_state = check_checkpoint(last)
     atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(resolved))
     L.seed_everything(cfg.seed, workers=True)
     started = time.time()
@@ -330,7 +331,7 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
     )
     checkpoint = str(last) if cfg.resume and last.exists() else None
     if evaluates_only:
-        load_trained_weights(system, last)
+        load_trained_weights(system, saved_state, last)
     elif checkpoint:
         log.info("resuming from %s", checkpoint)
     timings = {"time/setup_s": time.time() - started}
@@ -388,10 +389,10 @@ def run_stage(
         raise interrupted(trainer, last, "SIGINT", save=save)
 
 
-def load_trained_weights(system: SparseCraftSystem, checkpoint: Path) -> None:
-    """fit=false: the run evaluates (tests, exports) the weights of its folder's checkpoint, which
-    ``trainer.test`` alone would not load, so it loads them here, with the step the schedules read."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+def load_trained_weights(system: SparseCraftSystem, state: dict[str, Any], checkpoint: Path) -> None:
+    """fit=false: the run evaluates (tests, exports) the weights of its folder's checkpoint ``state``
+    (read by ``check_checkpoint``), which ``trainer.test`` alone would not load, so they load here, with
+    the step the schedules read."""
     system.on_load_checkpoint(state)
     system.load_state_dict(state["state_dict"])
     log.info("evaluating %s (step %d) without training", checkpoint, system.trained_steps)

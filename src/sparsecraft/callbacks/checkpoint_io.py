@@ -41,9 +41,9 @@ def nonfinite_tensors(checkpoint: dict) -> list[str]:
     return names
 
 
-def check_checkpoint(path: str | os.PathLike) -> None:
-    """Raise CheckpointError, naming ``path`` and the way out, when it cannot be read or holds
-    non-finite values."""
+def check_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The checkpoint at ``path``, loaded on the CPU; CheckpointError, naming ``path`` and the way out,
+    when it cannot be read or holds non-finite values."""
     path = Path(path)
     remedy = "pass resume=false to start the run over (or delete the file)"
     try:
@@ -60,6 +60,7 @@ def check_checkpoint(path: str | os.PathLike) -> None:
     bad = nonfinite_tensors(checkpoint) if isinstance(checkpoint, dict) else []
     if bad:
         raise CheckpointError(f"{path}: the checkpoint holds non-finite values ({bad[0]}, ...); {remedy}")
+    return checkpoint
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
