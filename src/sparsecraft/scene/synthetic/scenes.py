@@ -14,6 +14,7 @@ from sparsecraft.scene.sdf_shapes import (
     PolylineTube,
     RoundedBox,
     RoundedCylinder,
+    Shape,
     Sphere,
     Torus,
     Vec3,
@@ -60,74 +61,51 @@ def _ground_part(rng: np.random.Generator) -> Part:
     return Part("ground", shape, texture, specular=0.06, shininess=12.0)
 
 
+def _random_texture(
+    rng: np.random.Generator, colour_a: Vec3, colour_b: Vec3, pattern: str, period: float, **options: object
+) -> Texture:
+    """A texture whose phase and waves are drawn from ``rng``, in that order (it fixes each seed's look)."""
+    phase = float(rng.uniform(0, 2 * np.pi))
+    return Texture(colour_a, colour_b, pattern, period, phase=phase, waves=_smooth_waves(rng), **options)
+
+
+def _primitive_part(name: str, shape: Shape, texture: Texture) -> Part:
+    """One of the four primitives, which share a moderate specular highlight."""
+    return Part(name, shape, texture, specular=0.2, shininess=32.0)
+
+
 def _build_primitives(seed: int) -> SyntheticModel:
     rng = np.random.default_rng(seed)
     ground = _ground_part(rng)
-    sphere = Part(
-        "sphere",
-        Sphere(centre=(-0.3, 0.12, GROUND_TOP + 0.25), radius=0.26),
-        Texture(
-            (0.80, 0.25, 0.20),
-            (0.95, 0.80, 0.35),
-            "checker_3d",
-            period=0.13,
-            phase=float(rng.uniform(0, 2 * np.pi)),
-            waves=_smooth_waves(rng),
-        ),
-        specular=0.2,
-        shininess=32.0,
+    sphere_shape = Sphere(centre=(-0.3, 0.12, GROUND_TOP + 0.25), radius=0.26)
+    sphere_texture = _random_texture(rng, (0.80, 0.25, 0.20), (0.95, 0.80, 0.35), "checker_3d", 0.13)
+    box_shape = RoundedBox(
+        centre=(0.3, 0.18, GROUND_TOP + 0.195),
+        half_size=(0.16, 0.16, 0.2),
+        rounding=0.04,
+        rotation=rotation_about((0.0, 0.0, 1.0), 30.0),
     )
-    box = Part(
-        "box",
-        RoundedBox(
-            centre=(0.3, 0.18, GROUND_TOP + 0.195),
-            half_size=(0.16, 0.16, 0.2),
-            rounding=0.04,
-            rotation=rotation_about((0.0, 0.0, 1.0), 30.0),
-        ),
-        Texture(
-            (0.20, 0.45, 0.75),
-            (0.85, 0.90, 0.95),
-            "stripes",
-            period=0.07,
-            centre=(0.3, 0.18, GROUND_TOP),
-            phase=float(rng.uniform(0, 2 * np.pi)),
-            waves=_smooth_waves(rng),
-        ),
-        specular=0.2,
-        shininess=32.0,
+    box_texture = _random_texture(
+        rng, (0.20, 0.45, 0.75), (0.85, 0.90, 0.95), "stripes", 0.07, centre=(0.3, 0.18, GROUND_TOP)
     )
     torus_rotation = rotation_about((1.0, 0.0, 0.0), 70.0)
-    torus = Part(
-        "torus",
-        Torus(centre=(0.05, -0.4, GROUND_TOP + 0.235), major=0.19, minor=0.07, rotation=torus_rotation),
-        Texture(
-            (0.25, 0.65, 0.30),
-            (0.90, 0.90, 0.55),
-            "rings",
-            period=9.0,
-            centre=(0.05, -0.4, GROUND_TOP + 0.235),
-            rotation=torus_rotation,
-            phase=float(rng.uniform(0, 2 * np.pi)),
-            waves=_smooth_waves(rng),
-        ),
-        specular=0.2,
-        shininess=32.0,
+    torus_centre = (0.05, -0.4, GROUND_TOP + 0.235)
+    torus_shape = Torus(centre=torus_centre, major=0.19, minor=0.07, rotation=torus_rotation)
+    torus_texture = _random_texture(
+        rng,
+        (0.25, 0.65, 0.30),
+        (0.90, 0.90, 0.55),
+        "rings",
+        9.0,
+        centre=torus_centre,
+        rotation=torus_rotation,
     )
-    capsule = Part(
-        "capsule",
-        Capsule(start=(-0.02, 0.5, GROUND_TOP + 0.06), end=(-0.02, 0.5, 0.3), radius=0.08),
-        Texture(
-            (0.55, 0.30, 0.70),
-            (0.95, 0.75, 0.85),
-            "stripes",
-            period=0.09,
-            phase=float(rng.uniform(0, 2 * np.pi)),
-            waves=_smooth_waves(rng),
-        ),
-        specular=0.2,
-        shininess=32.0,
-    )
+    capsule_shape = Capsule(start=(-0.02, 0.5, GROUND_TOP + 0.06), end=(-0.02, 0.5, 0.3), radius=0.08)
+    capsule_texture = _random_texture(rng, (0.55, 0.30, 0.70), (0.95, 0.75, 0.85), "stripes", 0.09)
+    sphere = _primitive_part("sphere", sphere_shape, sphere_texture)
+    box = _primitive_part("box", box_shape, box_texture)
+    torus = _primitive_part("torus", torus_shape, torus_texture)
+    capsule = _primitive_part("capsule", capsule_shape, capsule_texture)
     return SyntheticModel(
         _cache=_geometry_cache("primitives"),
         name="primitives",
@@ -164,15 +142,8 @@ def _build_glossy(seed: int) -> SyntheticModel:
     knot = Part(
         "knot",
         _knot_shape(),
-        Texture(
-            (0.55, 0.45, 0.40),
-            (0.80, 0.75, 0.70),
-            "curve",
-            period=14.0,
-            phase=float(rng.uniform(0, 2 * np.pi)),
-            waves=_smooth_waves(rng),
-            variation=0.05,
-            rainbow=0.22,
+        _random_texture(
+            rng, (0.55, 0.45, 0.40), (0.80, 0.75, 0.70), "curve", 14.0, variation=0.05, rainbow=0.22
         ),
         specular=0.7,
         shininess=90.0,
