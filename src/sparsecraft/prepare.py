@@ -14,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from sparsecraft.cli import command_error, key_value_arguments
 from sparsecraft.errors import ConfigError, SceneError, SparseCraftError
 
 log = logging.getLogger("sparsecraft.prepare")
@@ -90,11 +91,9 @@ def run_sfm(
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m sparsecraft.prepare images=DIR out=DIR [single_camera=true] [camera_model=...]``."""
-    argv = sys.argv[1:] if argv is None else argv
-    if any(token in ("-h", "--help") for token in argv):
-        print(__doc__)
+    argv = key_value_arguments(argv, __doc__)
+    if argv is None:
         return 0
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     known = {"images", "out", "single_camera", "camera_model", "num_threads"}
     try:
         options = {}
@@ -116,8 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             num_threads=int(threads),
         )  # fmt: skip
     except SparseCraftError as error:
-        print(f"sparsecraft.prepare: error: {error}", file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.prepare", error)
     print(f"COLMAP model written to {model_dir}; images in {Path(options['out']) / 'images'}")
     return 0
 

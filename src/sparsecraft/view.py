@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sparsecraft.cli import command_error
 from sparsecraft.errors import CheckpointError, SparseCraftError
 from sparsecraft.scene.cameras import intrinsics_from_fov, invert_rigid, vertical_fov
 from sparsecraft.scene.io import to_uint8
@@ -365,8 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         viewer = open_run(args.run_dir, args.host, args.port, args.render_height, args.device)
     except (SparseCraftError, OSError) as error:
-        print(f"sparsecraft.view: error: {error}", file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.view", error)
     print(f"sparsecraft.view: serving {args.run_dir} at {viewer.url} (Ctrl-C to stop)", flush=True)
     try:
         while True:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from sparsecraft.cli import command_error
 from sparsecraft.errors import CheckpointError, SparseCraftError
 
 if TYPE_CHECKING:
@@ -82,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         write_mesh_atomic(mesh.transformed(scene_to_world), out)
         write_mesh_atomic(mesh, out.with_name(f"{out.stem}_scene.ply"))
     except SparseCraftError as error:
-        print(f"sparsecraft.export: error: {error}", file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.export", error)
     print(f"{out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (step {step})")
     return 0
 

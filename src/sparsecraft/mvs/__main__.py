@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import yaml
 
+from sparsecraft.cli import command_error, key_value_arguments
 from sparsecraft.errors import ConfigError, SparseCraftError
 
 if TYPE_CHECKING:
@@ -99,11 +100,9 @@ def load_scene(options: dict) -> tuple[Scene, list[int]]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command; returns the exit status (0, or 2 with a one-line error on stderr)."""
-    argv = sys.argv[1:] if argv is None else argv
-    if any(token in ("-h", "--help") for token in argv):
-        print(__doc__)
+    argv = key_value_arguments(argv, __doc__)
+    if argv is None:
         return 0
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         from sparsecraft.mvs.cues import extract_cues, make_config
 
@@ -128,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         _write_json(out / f"{stem}.json", summary)
     except SparseCraftError as error:
-        print(f"sparsecraft.mvs: error: {error}", file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.mvs", error)
     source = "from the cache" if cues.from_cache else f"in {cues.info.get('seconds', 0.0):.1f} s"
     print(f"{scene.name}: {len(cues)} {cfg.backend} points from views {cues.view_ids} {source} -> {ply_path}")
     return 0

@@ -1,0 +1,27 @@
+"""What the ``python -m sparsecraft.<command>`` entry points share: the ``key=value`` commands' help and
+logging set-up, and the one error line every command prints before it exits with status 2."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+ERROR_STATUS = 2
+
+
+def key_value_arguments(argv: list[str] | None, doc: str) -> list[str] | None:
+    """The tokens of a ``key=value`` command (``sys.argv[1:]`` when ``argv`` is None), with INFO logging
+    set up; None, after printing ``doc``, when they ask for help (``-h`` / ``--help``)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if any(token in ("-h", "--help") for token in argv):
+        print(doc)
+        return None
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    return argv
+
+
+def command_error(command: str, error: BaseException) -> int:
+    """Print ``<command>: error: <error>`` on stderr (``command`` as ``sparsecraft.export``); returns the
+    exit status, 2."""
+    print(f"{command}: error: {error}", file=sys.stderr)
+    return ERROR_STATUS
