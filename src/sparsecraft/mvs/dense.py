@@ -10,12 +10,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 
 from sparsecraft.cpp_extensions import load_cpp_extension
-from sparsecraft.scene.cameras import pixel_grid
+from sparsecraft.scene.cameras import invert_rigid, pixel_grid
+
+if TYPE_CHECKING:
+    from sparsecraft.scene.scene import Scene
 
 # Windows whose weighted intensity variance is below this (intensities in [0, 1]) carry no texture to match.
 MIN_WINDOW_VARIANCE = 1e-5
@@ -310,25 +314,57 @@ def reference_windows(
     return ReferenceWindows(rays, centre_rays, weights, weighted_ref, ref_norm)
 
 
+@dataclass
+class StereoViews:
+    """A dense backend's views on its device: images (N, H, W, 3) float32 and their gray (N, H, W);
+    intrinsics (N, 3, 3), scene_to_camera and camera_to_scene (N, 4, 4) float64; masks (N, H, W), None
+    where the config does not use them or the scene has none; sources: each view's source views."""
+
+    device: torch.device
+    images: torch.Tensor
+    gray: torch.Tensor
+    intrinsics: torch.Tensor
+    scene_to_camera: torch.Tensor
+    camera_to_scene: torch.Tensor
+    masks: torch.Tensor | None
+    sources: list[list[int]]
+
+
+def stereo_views(scene: Scene, cfg: DenseStereoConfig, num_sources: int) -> StereoViews:
+    """``scene``'s views on ``cfg.device`` (None: the images' device), each with its ``num_sources``
+    nearest views by viewing angle as sources (:func:`select_sources`)."""
+    device = torch.device(cfg.device) if cfg.device else scene.images.device
+    images = scene.images.to(device=device, dtype=torch.float32)
+    scene_to_camera = scene.scene_to_camera.to(device=device, dtype=torch.float64)
+    return StereoViews(
+        device=device,
+        images=images,
+        gray=to_gray(images),
+        intrinsics=scene.intrinsics.to(device=device, dtype=torch.float64),
+        scene_to_camera=scene_to_camera,
+        camera_to_scene=invert_rigid(scene_to_camera),
+        masks=scene.masks.to(device) if (cfg.use_masks and scene.masks is not None) else None,
+        sources=select_sources(scene.camera_centres_scene.to(device), num_sources),
+    )
+
+
 def fused_cloud(
+    views: StereoViews,
     depth: torch.Tensor,
     valid: torch.Tensor,
     normals: torch.Tensor,
     normals_valid: torch.Tensor,
-    images: torch.Tensor,
-    intrinsics: torch.Tensor,
-    scene_to_camera: torch.Tensor,
     cfg: DenseStereoConfig,
     info: dict,
 ) -> dict:
-    """A dense backend's result: the depth maps fused with ``cfg``'s consistency settings (arguments as in
-    ``sparsecraft.mvs.fusion.fuse_depth_maps``). Returns points, normals, colours (M, 3) on the CPU, info
-    (``info`` plus valid pixel counts, voxel size, fusion time), depth and valid."""
+    """A dense backend's result: the depth maps of ``views`` fused with ``cfg``'s consistency settings
+    (arguments as in ``sparsecraft.mvs.fusion.fuse_depth_maps``). Returns points, normals, colours (M, 3)
+    on the CPU, info (``info`` plus valid pixel counts, voxel size, fusion time), depth and valid."""
     from sparsecraft.mvs.fusion import fuse_depth_maps
 
     started = time.perf_counter()
     fused = fuse_depth_maps(
-        depth, valid, normals, normals_valid, images, intrinsics, scene_to_camera,
+        depth, valid, normals, normals_valid, views.images, views.intrinsics, views.scene_to_camera,
         max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
         min_consistent=cfg.min_consistent, voxel_size=cfg.voxel_size,
     )  # fmt: skip

@@ -33,10 +33,9 @@ from sparsecraft.mvs.dense import (
     fused_cloud,
     reference_windows,
     resized_intrinsics,
-    select_sources,
     slanted_window_ncc,
     sphere_depth_range,
-    to_gray,
+    stereo_views,
     window_corners,
     window_offsets,
     window_std,
@@ -474,26 +473,20 @@ def run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
 
 
 def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
-    device = torch.device(cfg.device) if cfg.device else scene.images.device
-    images = scene.images.to(device=device, dtype=torch.float32)
-    gray = to_gray(images)
-    intrinsics = scene.intrinsics.to(device=device, dtype=torch.float64)
-    scene_to_camera = scene.scene_to_camera.to(device=device, dtype=torch.float64)
-    camera_to_scene = invert_rigid(scene_to_camera)
-    masks = scene.masks.to(device) if (cfg.use_masks and scene.masks is not None) else None
-    sources = select_sources(scene.camera_centres_scene.to(device), cfg.num_sources)
-    generator = torch.Generator(device=device).manual_seed(cfg.seed)
-    chunk = cfg.chunk if device.type == "cpu" else 8 * cfg.chunk
+    stereo = stereo_views(scene, cfg, cfg.num_sources)
+    sources = stereo.sources
+    generator = torch.Generator(device=stereo.device).manual_seed(cfg.seed)
+    chunk = cfg.chunk if stereo.device.type == "cpu" else 8 * cfg.chunk
     started = time.perf_counter()
-    views = range(gray.shape[0])
-    pyramid = image_pyramid(gray, intrinsics, cfg.coarse_max_size)
+    views = range(stereo.gray.shape[0])
+    pyramid = image_pyramid(stereo.gray, stereo.intrinsics, cfg.coarse_max_size)
     geometric = cfg.geometric_iterations > 0 and len(views) > 1
     passes = len(views) * (2 if geometric else 1)
     results = []
     for ref in views:
-        mask = None if masks is None else masks[ref]
+        mask = None if stereo.masks is None else stereo.masks[ref]
         results.append(
-            patchmatch_view(pyramid, scene_to_camera, ref, sources[ref], mask, cfg, generator, chunk)
+            patchmatch_view(pyramid, stereo.scene_to_camera, ref, sources[ref], mask, cfg, generator, chunk)
         )
         report("cues", len(results), passes, "view passes", "PatchMatch, photometric")
     depth, valid = _depth_maps(results, cfg)
@@ -502,13 +495,18 @@ def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
         done = cfg.iterations + cfg.fine_iterations * (len(pyramid) - 1)
         for ref in views:
             planes, level = results[ref]
-            level.geometry = _source_depths(depth, intrinsics, scene_to_camera, ref, sources[ref])
+            level.geometry = _source_depths(
+                depth, stereo.intrinsics, stereo.scene_to_camera, ref, sources[ref]
+            )
             planes.score = torch.full_like(planes.score, -1.0)  # re-scored with the geometric term
             patchmatch_level(level, planes, cfg.geometric_iterations, done, cfg, generator, chunk)
             report("cues", len(views) + ref + 1, passes, "view passes", "PatchMatch, geometric")
         depth, valid = _depth_maps(results, cfg)
     normals = torch.stack(
-        [planes.normal @ camera_to_scene[ref, :3, :3].float().T for ref, (planes, _) in enumerate(results)]
+        [
+            planes.normal @ stereo.camera_to_scene[ref, :3, :3].float().T
+            for ref, (planes, _) in enumerate(results)
+        ]
     )
     info = {
         "sources": sources,
@@ -516,7 +514,7 @@ def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
         "photometric_seconds": round(photometric_seconds, 3),
         "geometric_seconds": round(time.perf_counter() - started - photometric_seconds, 3),
     }
-    result = fused_cloud(depth, valid, normals, valid, images, intrinsics, scene_to_camera, cfg, info)
+    result = fused_cloud(stereo, depth, valid, normals, valid, cfg, info)
     result["score"] = torch.stack([planes.score for planes, _ in results])
     return result
 

@@ -26,15 +26,14 @@ from sparsecraft.mvs.dense import (
     fused_cloud,
     reference_windows,
     resized_intrinsics,
-    select_sources,
     slanted_window_ncc,
     sphere_depth_range,
-    to_gray,
+    stereo_views,
     window_corners,
     window_offsets,
     window_std,
 )
-from sparsecraft.scene.cameras import invert_rigid, pixel_grid
+from sparsecraft.scene.cameras import pixel_grid
 from sparsecraft.threads import cpu_threads
 
 if TYPE_CHECKING:
@@ -377,20 +376,17 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     sweep, then slanted-window refinement, then confidence filtering.
 
     Returns a dict with depth, score (N, H, W) float32, valid (N, H, W) bool, sources (list of lists),
-    num_depths (list of ints), images, intrinsics, scene_to_camera, all on the sweep device.
+    num_depths (list of ints), views (the StereoViews swept) and its images, intrinsics, scene_to_camera,
+    all on the sweep device.
     """
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
 
-    device = torch.device(cfg.device) if cfg.device else scene.images.device
-    images = scene.images.to(device=device, dtype=torch.float32)
-    gray = to_gray(images)
-    intrinsics = scene.intrinsics.to(device=device, dtype=torch.float64)
-    scene_to_camera = scene.scene_to_camera.to(device=device, dtype=torch.float64)
-    camera_to_scene = invert_rigid(scene_to_camera)
+    views = stereo_views(scene, cfg, cfg.num_sources)
+    device, gray, masks, sources = views.device, views.gray, views.masks, views.sources
+    intrinsics, scene_to_camera = views.intrinsics, views.scene_to_camera
+    camera_to_scene = views.camera_to_scene
     num_views, height, width = gray.shape
     identity = torch.eye(4, dtype=torch.float32, device=device)
-    sources = select_sources(scene.camera_centres_scene.to(device), cfg.num_sources)
-    masks = scene.masks.to(device) if (cfg.use_masks and scene.masks is not None) else None
     # Large images are swept at a reduced size (the sweep's cost grows with pixels times planes) and
     # refined at full size, with one more halving refinement pass per halving of the sweep's size.
     factor = math.ceil(max(height, width) / cfg.sweep_max_size) if cfg.sweep_max_size else 1
@@ -480,7 +476,8 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
         "valid": torch.stack(valids),
         "sources": sources,
         "num_depths": counts,
-        "images": images,
+        "views": views,
+        "images": views.images,
         "intrinsics": intrinsics,
         "scene_to_camera": scene_to_camera,
         "timings": {k: round(v, 3) for k, v in timings.items()},
@@ -503,7 +500,7 @@ def _run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     sweep = sweep_all_views(scene, cfg)
     fusion_started = time.perf_counter()
     depth, valid = sweep["depth"], sweep["valid"]
-    camera_to_scene = invert_rigid(sweep["scene_to_camera"])
+    camera_to_scene = sweep["views"].camera_to_scene
     normals, normals_ok = [], []
     for view in range(depth.shape[0]):
         smoothed = smooth_depth(depth[view], valid[view], cfg.depth_smoothing, cfg.max_relative_depth)
@@ -516,8 +513,7 @@ def _run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     normals_seconds = time.perf_counter() - fusion_started
     info = {"num_depths": sweep["num_depths"], "sources": sweep["sources"], **sweep["timings"]}
     result = fused_cloud(
-        depth, valid, torch.stack(normals), torch.stack(normals_ok), sweep["images"], sweep["intrinsics"],
-        sweep["scene_to_camera"], cfg, info,
-    )  # fmt: skip
+        sweep["views"], depth, valid, torch.stack(normals), torch.stack(normals_ok), cfg, info
+    )
     result["info"]["fusion_seconds"] += round(normals_seconds, 3)
     return result
