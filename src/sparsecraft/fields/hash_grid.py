@@ -98,9 +98,30 @@ def progressive_fd_eps(
 
 
 class ProgressiveLevelState:
-    """The progressive level mask shared by the hash-grid backends (a mixin for an nn.Module with
-    ``n_levels`` and ``n_features_per_level``): ``active_levels`` is a checkpointed buffer, levels >= it
-    output zeros."""
+    """What the hash-grid backends share (a mixin for an nn.Module): the tcnn-style configuration and the
+    level geometry it implies (:meth:`init_layout`), and the progressive level mask: ``active_levels`` is
+    a checkpointed buffer, levels >= it output zeros."""
+
+    def init_layout(
+        self,
+        n_levels: int,
+        n_features_per_level: int,
+        log2_hashmap_size: int,
+        base_resolution: int,
+        finest_resolution: int,
+    ) -> list[float]:
+        """Set the configuration and each level's resolution and table size; returns the level scales (L,)."""
+        self.n_levels = int(n_levels)
+        self.n_features_per_level = int(n_features_per_level)
+        self.log2_hashmap_size = int(log2_hashmap_size)
+        self.base_resolution = int(base_resolution)
+        self.finest_resolution = int(finest_resolution)
+        self.per_level_scale = per_level_scale_from_resolutions(base_resolution, finest_resolution, n_levels)
+        self.output_dim = self.n_levels * self.n_features_per_level
+        scales = tcnn_level_scales(self.n_levels, self.base_resolution, self.per_level_scale)
+        self.level_resolutions = [grid_resolution(scale) for scale in scales]
+        self.level_table_sizes = level_table_sizes(self.level_resolutions, self.log2_hashmap_size)
+        return scales
 
     def init_level_state(self, active_levels: int | None) -> None:
         self.register_buffer("level_ids", torch.arange(self.n_levels), persistent=False)
@@ -167,18 +188,10 @@ class HashGrid(ProgressiveLevelState, nn.Module):
             )
         if n_features_per_level < 1:
             raise ConfigError(f"hash grid: n_features_per_level must be >= 1, got {n_features_per_level}")
-        self.n_levels = int(n_levels)
-        self.n_features_per_level = int(n_features_per_level)
-        self.log2_hashmap_size = int(log2_hashmap_size)
-        self.base_resolution = int(base_resolution)
-        self.finest_resolution = int(finest_resolution)
-        self.per_level_scale = per_level_scale_from_resolutions(base_resolution, finest_resolution, n_levels)
-        self.output_dim = self.n_levels * self.n_features_per_level
+        scales = self.init_layout(
+            n_levels, n_features_per_level, log2_hashmap_size, base_resolution, finest_resolution
+        )
         self.skip_inactive_levels = bool(skip_inactive_levels)
-
-        scales = tcnn_level_scales(self.n_levels, self.base_resolution, self.per_level_scale)
-        self.level_resolutions = [grid_resolution(scale) for scale in scales]
-        self.level_table_sizes = level_table_sizes(self.level_resolutions, self.log2_hashmap_size)
         self.level_offsets = [0]
         for size in self.level_table_sizes[:-1]:
             self.level_offsets.append(self.level_offsets[-1] + size)

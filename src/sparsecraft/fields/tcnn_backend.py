@@ -19,14 +19,7 @@ from torch import nn
 
 from sparsecraft.errors import ConfigError
 from sparsecraft.fields import fused_cpu
-from sparsecraft.fields.hash_grid import (
-    HashGrid,
-    ProgressiveLevelState,
-    grid_resolution,
-    level_table_sizes,
-    per_level_scale_from_resolutions,
-    tcnn_level_scales,
-)
+from sparsecraft.fields.hash_grid import HashGrid, ProgressiveLevelState
 
 log = logging.getLogger(__name__)
 
@@ -69,16 +62,9 @@ class TcnnHashGrid(ProgressiveLevelState, nn.Module):
         tcnn = import_tcnn()
         if tcnn is None:
             raise ConfigError("hash grid backend 'tcnn': the tinycudann package is not importable")
-        self.n_levels = int(n_levels)
-        self.n_features_per_level = int(n_features_per_level)
-        self.log2_hashmap_size = int(log2_hashmap_size)
-        self.base_resolution = int(base_resolution)
-        self.finest_resolution = int(finest_resolution)
-        self.per_level_scale = per_level_scale_from_resolutions(base_resolution, finest_resolution, n_levels)
-        self.output_dim = self.n_levels * self.n_features_per_level
-        scales = tcnn_level_scales(self.n_levels, self.base_resolution, self.per_level_scale)
-        self.level_resolutions = [grid_resolution(scale) for scale in scales]
-        self.level_table_sizes = level_table_sizes(self.level_resolutions, self.log2_hashmap_size)
+        self.init_layout(
+            n_levels, n_features_per_level, log2_hashmap_size, base_resolution, finest_resolution
+        )
         config = {
             "otype": "HashGrid",
             "n_levels": self.n_levels,
