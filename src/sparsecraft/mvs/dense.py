@@ -160,6 +160,17 @@ def window_corners(window: int) -> list[int]:
     return [0, last, last * window, window * window - 1]
 
 
+def weighted_window(
+    window: int, dilation: int, dtype: torch.dtype, device: torch.device | str | None
+) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """A scoring window: its offsets (Q, 2) (``window_offsets``), Gaussian spatial weights (1, Q) whose
+    sigma is the window's half width in pixels (at least 1), and its corners (``window_corners``)."""
+    offsets = window_offsets(window, dilation, dtype=dtype, device=device)
+    spatial_sigma = max(1.0, (window // 2) * dilation)
+    spatial_weights = torch.exp(-0.5 * (offsets**2).sum(-1) / spatial_sigma**2)[None]
+    return offsets, spatial_weights, window_corners(window)
+
+
 NCC_SOURCE = Path(__file__).with_name("csrc") / "slanted_ncc_cpu.cpp"
 
 

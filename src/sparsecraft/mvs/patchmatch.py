@@ -36,8 +36,7 @@ from sparsecraft.mvs.dense import (
     slanted_window_ncc,
     sphere_depth_range,
     stereo_views,
-    window_corners,
-    window_offsets,
+    weighted_window,
     window_std,
 )
 from sparsecraft.progress import report
@@ -302,10 +301,9 @@ def patchmatch_level(
     step_offset: sweeps already done at coarser levels; perturbations shrink by half with every sweep.
     """
     height, width = level.reference.shape
-    offsets = window_offsets(cfg.window, cfg.dilation, dtype=torch.float32, device=level.reference.device)
-    spatial_sigma = max(1.0, (cfg.window // 2) * cfg.dilation)
-    spatial_weights = torch.exp(-0.5 * (offsets**2).sum(-1) / spatial_sigma**2)[None]
-    corners = window_corners(cfg.window)
+    offsets, spatial_weights, corners = weighted_window(
+        cfg.window, cfg.dilation, torch.float32, level.reference.device
+    )
     parity = (
         torch.arange(height, device=level.reference.device)[:, None]
         + torch.arange(width, device=level.reference.device)[None]

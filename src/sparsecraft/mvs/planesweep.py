@@ -29,8 +29,7 @@ from sparsecraft.mvs.dense import (
     slanted_window_ncc,
     sphere_depth_range,
     stereo_views,
-    window_corners,
-    window_offsets,
+    weighted_window,
     window_std,
 )
 from sparsecraft.scene.cameras import pixel_grid
@@ -290,10 +289,7 @@ def refine_slanted(
     src_k = src_intrinsics.to(torch.float64)
     warp = (src_k @ ref_to_src[:, :3, :3].to(torch.float64)).to(dtype)  # (S, 3, 3) K_s R
     src_offsets = (src_k @ ref_to_src[:, :3, 3:].to(torch.float64))[..., 0].to(dtype)  # (S, 3) K_s t
-    offsets = window_offsets(cfg.refine_window, cfg.refine_dilation, dtype=dtype, device=device)
-    corners = window_corners(cfg.refine_window)
-    spatial_sigma = max(1.0, (cfg.refine_window // 2) * cfg.refine_dilation)
-    spatial_weights = torch.exp(-0.5 * (offsets**2).sum(-1) / spatial_sigma**2)[None]  # (1, Q)
+    offsets, spatial_weights, corners = weighted_window(cfg.refine_window, cfg.refine_dilation, dtype, device)
     steps = torch.arange(-num_steps, num_steps + 1, dtype=dtype, device=device)
     top_k = max(1, min(cfg.top_k, sources.shape[0]))
     new_depth = depth.clone()
