@@ -138,14 +138,17 @@ def in_process_steps_per_s(overrides: list[str], warmup: int, measured: int) -> 
     return measured / (timer.finished - timer.started), system.model, datamodule
 
 
-def render_seconds(model, scene, height: int, width: int, chunk: int, termination: float | None) -> float:
-    """Wall time of one evaluation render of the first view of ``scene`` at height x width."""
+def render_seconds(
+    model, scene, height: int, width: int, chunk: int, termination: float | None, wave_samples: int = 4
+) -> float:
+    """Wall time of one evaluation render of the first view of ``scene`` at height x width, stopping rays
+    at transmittance ``termination`` checked every ``wave_samples`` samples."""
     from sparsecraft.mvs.dense import resized_intrinsics
     from sparsecraft.scene.cameras import image_rays
 
     intrinsics = resized_intrinsics(scene.intrinsics[0], (height, width), (scene.height, scene.width))
     origins, directions = image_rays(intrinsics, scene.scene_to_camera[0], height, width)
-    model.eval_chunk, model.eval_termination = chunk, termination
+    model.eval_chunk, model.eval_termination, model.eval_wave_samples = chunk, termination, wave_samples
     started = time.perf_counter()
     model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
     return time.perf_counter() - started
@@ -182,6 +185,7 @@ def bench_train() -> list[dict]:
             row["occupied_fraction"] = round(model.occupancy_grid.occupied_fraction(), 3)
             scene = datamodule.val_scene
             row["view_400x300_now_s"] = round(render_seconds(model, scene, 300, 400, 8192, 1e-4), 1)
+            row["view_400x300_waves_64_s"] = round(render_seconds(model, scene, 300, 400, 8192, 1e-4, 64), 1)
         print(f"train {name}: {row}", flush=True)
         rows.append(row)
     return rows
@@ -288,6 +292,7 @@ def bench_eval(run_dir: Path) -> list[dict]:
     with torch_encoders(model):
         before = render_seconds(model, scene, 300, 400, 2048, None)
     now = render_seconds(model, scene, 300, 400, 8192, 1e-4)
+    long_waves = render_seconds(model, scene, 300, 400, 8192, 1e-4, 64)
     rows = [
         {
             "what": "one 400x300 test view, demo network",
@@ -295,9 +300,17 @@ def bench_eval(run_dir: Path) -> list[dict]:
             "now_s": round(now, 2),
             "speed_up": round(before / now, 2),
             "note": "before: torch encoder, every ray shaded, chunks of 2048 rays",
-        }
+        },
+        {
+            "what": "the same view, termination checked every 64 samples (before) or 4 (now)",
+            "before_s": round(long_waves, 2),
+            "now_s": round(now, 2),
+            "speed_up": round(long_waves / now, 2),
+            "note": "model.eval_wave_samples: the samples of a wave behind the surface are shaded",
+        },
     ]
-    print(f"eval {rows[-1]}", flush=True)
+    for row in rows:
+        print(f"eval {row}", flush=True)
     with torch.no_grad(), torch_encoders(model):
         old = best_of(lambda: old_mesh_passes(model.sdf_field.sdf, model.radius, 256), 1)
     with torch.no_grad():
@@ -429,7 +442,8 @@ def main(argv: list[str]) -> int:
     if "train" in results:
         parts += ["", "## Training steps/s (in process)", ""]
         columns = ["case", "before_steps_per_s", "now_steps_per_s", "speed_up"]
-        parts.append(table(results["train"], columns + ["occupied_fraction", "view_400x300_now_s"]))
+        view_columns = ["occupied_fraction", "view_400x300_now_s", "view_400x300_waves_64_s"]
+        parts.append(table(results["train"], columns + view_columns))
     if "demo" in results:
         parts += ["", "## `+experiment=demo` end to end", ""]
         parts.append(

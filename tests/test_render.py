@@ -634,7 +634,7 @@ def test_next_train_ray_count():
     assert next_train_ray_count(1, 10**9, 1, 1024) == 1
 
 
-@pytest.mark.parametrize("wave_steps", [7, 64])
+@pytest.mark.parametrize("wave_steps", [1, 4, 7, 64])
 def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
     step, inv_s = DIAGONAL_STEP, 2000.0
     origins, directions = camera_rays(24)
@@ -659,6 +659,24 @@ def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
     assert (terminated.opacity - full.opacity).abs().max() <= threshold + 1e-6
     # The grid keeps a band at the front and one at the back of the sphere; the back one is never shaded.
     assert terminated.num_samples_foreground < 0.6 * full.num_samples_foreground
+
+
+def test_short_waves_shade_fewer_samples_behind_the_surface_for_the_same_pixels():
+    step, inv_s = DIAGONAL_STEP, 2000.0
+    origins, directions = camera_rays(24)
+    grid = sphere_grid(step, inv_s, resolution=64)
+    common = dict(
+        radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]), occupancy_grid=grid,
+        termination_threshold=1e-4,
+    )  # fmt: skip
+    long_waves = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
+                             wave_steps=64, **common)  # fmt: skip
+    short_waves = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
+                              wave_steps=4, **common)  # fmt: skip
+    # Both stop a ray within a wave of its transmittance falling below the threshold, so the pixels
+    # agree to the threshold; the short waves stop within 4 samples instead of up to 64.
+    assert (short_waves.rgb - long_waves.rgb).abs().max() <= 1e-4 + 1e-6
+    assert short_waves.num_samples_foreground < 0.5 * long_waves.num_samples_foreground
 
 
 class _SphereField(torch.nn.Module):
@@ -710,3 +728,12 @@ def test_evaluation_renders_march_at_their_own_density_and_training_keeps_its_ow
     assert train_samples[None] == train_samples[1024]
     with pytest.raises(ConfigError, match="model.eval_num_samples_per_ray"):
         _sphere_model(0)
+
+
+def test_a_wave_of_no_samples_is_refused_by_name():
+    from sparsecraft.model import SparseCraftModel
+
+    with pytest.raises(ConfigError, match="model.eval_wave_samples"):
+        SparseCraftModel(
+            _SphereField(), _ConstantRadiance(), OccupancyGrid(radius=1.0, resolution=8), eval_wave_samples=0
+        )

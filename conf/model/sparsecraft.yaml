@@ -15,6 +15,9 @@ eval_max_samples: 262144
 # Evaluation renders (validation, test views) stop a ray once its transmittance is below this: a pixel
 # changes by at most this much, the samples behind the surface are never shaded. null: shade all.
 eval_termination: 1.0e-4
+# ... checked after every this many samples of a ray (smaller: fewer samples shaded behind the surface,
+# more passes over the chunk).
+eval_wave_samples: 4
 # Evaluation renders march with this many samples per ray (the training step otherwise: null). Finer
 # than training is worth it where training marches coarsely (preset=cpu); the weights do not change.
 eval_num_samples_per_ray: null

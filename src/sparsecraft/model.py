@@ -63,6 +63,7 @@ class SparseCraftModel(nn.Module):
         eval_termination: float | None = 1e-4,
         eval_max_samples: int = 1 << 18,
         eval_num_samples_per_ray: int | None = None,
+        eval_wave_samples: int = 4,
     ) -> None:
         super().__init__()
         self.sdf_field = sdf_field
@@ -87,6 +88,13 @@ class SparseCraftModel(nn.Module):
         self.eval_chunk = eval_chunk
         self.eval_termination = eval_termination
         self.eval_max_samples = eval_max_samples
+        # Early termination is checked between waves of this many samples per ray: the samples of a wave
+        # that lie behind the surface are shaded all the same. With waves of 64 about half of all shaded
+        # samples were (dtu_scan24, preset=cpu: 48% had transmittance below 1e-4); waves of 4 render the
+        # same view in about 0.6x the time (0.5x at 512 samples per ray).
+        if eval_wave_samples < 1:
+            raise ConfigError(f"model.eval_wave_samples must be >= 1, got {eval_wave_samples}")
+        self.eval_wave_samples = eval_wave_samples
         self.occupancy_skips_interior = occupancy_skips_interior
         # inv_s = exp(10 v), learned (method.md s1.3).
         self.variance = nn.Parameter(torch.tensor(float(variance_init)))
@@ -209,6 +217,7 @@ class SparseCraftModel(nn.Module):
             # memory of every call of the fields, whatever the rays' sample counts.
             termination_threshold=self.eval_termination or 0.0,
             max_shaded_samples=self.eval_max_samples,
+            wave_steps=self.eval_wave_samples,
             between_chunks=between_chunks,
             **kwargs,
         )
