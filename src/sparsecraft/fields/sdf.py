@@ -149,15 +149,17 @@ class SDFField(nn.Module):
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points: (P, 3) scene frame -> (sdf (P,) in scene units, feature (P, feature_dim + 3))."""
+        out, normalised = self._network(points)
+        return self.radius * out[:, 0], torch.cat([out, normalised], dim=-1)
+
+    def _network(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """points: (P, 3) -> (MLP output (P, feature_dim), points / R (P, 3))."""
         normalised = points / self.radius  # [-1, 1]
         # The grid is only defined on [0, 1]^3; the xyz channel carries the position outside the cube.
         grid_input = (0.5 * normalised + 0.5).clamp(0.0, 1.0)
         encoded = self.encoding(grid_input).to(points.dtype)
         mlp_input = torch.cat([normalised, encoded], dim=-1) if self.include_xyz else encoded
-        out = self.mlp(mlp_input)
-        sdf = self.radius * out[:, 0]
-        feature = torch.cat([out, normalised], dim=-1)
-        return sdf, feature
+        return self.mlp(mlp_input), normalised
 
     def sdf(self, points: torch.Tensor) -> torch.Tensor:
         """points: (P, 3) -> sdf (P,)."""
@@ -189,9 +191,11 @@ class SDFField(nn.Module):
         steps = torch.cat([axis_steps, -axis_steps], dim=0)  # (6, 3): +x +y +z -x -y -z
         offset_points = (points[None, :, :] + steps[:, None, :]).clamp(-self.radius, self.radius)  # (6, P, 3)
         batch = torch.cat([points, offset_points.reshape(-1, 3)], dim=0)  # (7P, 3)
-        sdf_all, feature_all = self.forward(batch)
+        # Only the centres need the feature: building it for the 6 offsets too was a (7P, F) copy.
+        out_all, normalised_all = self._network(batch)
+        sdf_all = self.radius * out_all[:, 0]
         sdf = sdf_all[:n_points]
-        feature = feature_all[:n_points]
+        feature = torch.cat([out_all[:n_points], normalised_all[:n_points]], dim=-1)
         offset_sdf = sdf_all[n_points:].reshape(2, 3, n_points)  # (sign, axis, P)
         axis_coordinates = offset_points.reshape(2, 3, n_points, 3).diagonal(dim1=1, dim2=3)  # (2, P, 3)
         spacing = (axis_coordinates[0] - axis_coordinates[1]).clamp_min(1e-12)  # (P, 3)
