@@ -9,10 +9,10 @@ trainer:
   max_steps: 2000
 model:
   num_samples_per_ray: 256
-  # Evaluation renders march at twice the training density: at 256 the surface's opacity band gets
-  # about 10 samples, which blurs its colour (dtu_scan24 25,22,28, protocol=masked: masked PSNR 20.37 dB
-  # at 256, 20.55 at 512, the same weights). Short termination waves (model.eval_wave_samples) pay for it.
-  eval_num_samples_per_ray: 512
+  # Evaluation renders march at the training density. model.eval_num_samples_per_ray=512 renders
+  # sharper (dtu_scan24 25,22,28, protocol=masked: masked PSNR 20.37 -> 20.55 dB, the same weights) at
+  # 1.6x the time per view; both dtu_scan24 preset runs then measured 16.5 and 15.9 min on 2 cores
+  # (11.0 and 12.0 at 256), past the 15 minutes this preset is sized for.
   background_samples: 16
   sdf_field:
     n_levels: 16
