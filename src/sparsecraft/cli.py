@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 import sys
 
+from sparsecraft.errors import error_line
+
 ERROR_STATUS = 2
 
 
@@ -20,8 +22,8 @@ def key_value_arguments(argv: list[str] | None, doc: str) -> list[str] | None:
     return argv
 
 
-def command_error(command: str, error: BaseException) -> int:
-    """Print ``<command>: error: <error>`` on stderr (``command`` as ``sparsecraft.export``); returns the
-    exit status, 2."""
-    print(f"{command}: error: {error}", file=sys.stderr)
+def command_error(command: str, error: object) -> int:
+    """Print ``command``'s :func:`~sparsecraft.errors.error_line` for ``error`` on stderr; returns the exit
+    status, 2."""
+    print(error_line(error, command), file=sys.stderr)
     return ERROR_STATUS

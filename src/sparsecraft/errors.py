@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 
-def error_line(error: object) -> str:
-    """The one line an entry point prints for an error before it exits."""
-    return f"sparsecraft: error: {error}".replace("\n", " ")
+def error_line(error: object, command: str = "sparsecraft") -> str:
+    """The one line an entry point prints for an error before it exits (``command``: the entry point, as
+    ``sparsecraft.export``; the message's own line breaks become spaces)."""
+    return f"{command}: error: {error}".replace("\n", " ")
 
 
 class SparseCraftError(Exception):

@@ -15,9 +15,9 @@ Each run says what it was through Hydra's ``.hydra/config.yaml`` (``name``, ``da
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
+from sparsecraft.cli import command_error
 from sparsecraft.errors import SparseCraftError
 from sparsecraft.report.aggregate import Aggregate, Best, Column, PaperTable
 from sparsecraft.report.paper_tables import (
@@ -75,8 +75,7 @@ def report_table(table: str, folders: list[Path], out: Path | None) -> int:
         if out is not None:
             write_table(result, out)
     except SparseCraftError as error:
-        print(f"sparsecraft.report: error: {error}".replace("\n", " "), file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.report", error)
     return 0
 
 
@@ -96,17 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     missing = [str(f) for f in args.folders if not f.is_dir()]
     if missing:
-        print(f"sparsecraft.report: error: no such folder: {', '.join(missing)}", file=sys.stderr)
-        return 2
+        return command_error("sparsecraft.report", f"no such folder: {', '.join(missing)}")
     if args.table is not None:
         return report_table(args.table, args.folders, args.out)
     rows = collect(args.folders)
     if not rows:
-        print(
-            f"sparsecraft.report: error: no metrics.json below {', '.join(map(str, args.folders))}",
-            file=sys.stderr,
-        )
-        return 2
+        folders = ", ".join(map(str, args.folders))
+        return command_error("sparsecraft.report", f"no metrics.json below {folders}")
     markdown, comma_separated = tables(rows, args.metrics.split(","))
     print(markdown)
     if args.out is not None:
