@@ -371,9 +371,8 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     """Depth maps of every view of ``scene`` (already restricted to the views to use): fronto-parallel
     sweep, then slanted-window refinement, then confidence filtering.
 
-    Returns a dict with depth, score (N, H, W) float32, valid (N, H, W) bool, sources (list of lists),
-    num_depths (list of ints), views (the StereoViews swept) and its images, intrinsics, scene_to_camera,
-    all on the sweep device.
+    Returns a dict with depth, score (N, H, W) float32, valid (N, H, W) bool, num_depths (list of ints)
+    and views (the StereoViews swept: images, cameras and sources), all on the sweep device.
     """
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
 
@@ -470,12 +469,8 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
         "depth": torch.stack(depths),
         "score": torch.stack(scores),
         "valid": torch.stack(valids),
-        "sources": sources,
         "num_depths": counts,
         "views": views,
-        "images": views.images,
-        "intrinsics": intrinsics,
-        "scene_to_camera": scene_to_camera,
         "timings": {k: round(v, 3) for k, v in timings.items()},
     }
 
@@ -496,20 +491,18 @@ def _run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     sweep = sweep_all_views(scene, cfg)
     fusion_started = time.perf_counter()
     depth, valid = sweep["depth"], sweep["valid"]
-    camera_to_scene = sweep["views"].camera_to_scene
+    views = sweep["views"]
     normals, normals_ok = [], []
     for view in range(depth.shape[0]):
         smoothed = smooth_depth(depth[view], valid[view], cfg.depth_smoothing, cfg.max_relative_depth)
         n, ok = normals_from_depth(
-            smoothed, valid[view], sweep["intrinsics"][view], camera_to_scene[view].float(),
+            smoothed, valid[view], views.intrinsics[view], views.camera_to_scene[view].float(),
             step=cfg.normal_step, max_relative_step=cfg.max_relative_depth,
         )  # fmt: skip
         normals.append(n)
         normals_ok.append(ok)
     normals_seconds = time.perf_counter() - fusion_started
-    info = {"num_depths": sweep["num_depths"], "sources": sweep["sources"], **sweep["timings"]}
-    result = fused_cloud(
-        sweep["views"], depth, valid, torch.stack(normals), torch.stack(normals_ok), cfg, info
-    )
+    info = {"num_depths": sweep["num_depths"], "sources": views.sources, **sweep["timings"]}
+    result = fused_cloud(views, depth, valid, torch.stack(normals), torch.stack(normals_ok), cfg, info)
     result["info"]["fusion_seconds"] += round(normals_seconds, 3)
     return result
