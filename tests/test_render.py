@@ -634,26 +634,25 @@ def test_next_train_ray_count():
     assert next_train_ray_count(1, 10**9, 1, 1024) == 1
 
 
-@pytest.mark.parametrize("wave_steps", [1, 4, 7, 64])
-def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
+def render_sphere_in_grid(**options):
+    """The sphere through its occupancy grid, seen by camera_rays(24), with render_rays ``options``."""
     step, inv_s = DIAGONAL_STEP, 2000.0
     origins, directions = camera_rays(24)
     grid = sphere_grid(step, inv_s, resolution=64)
-    common = dict(
-        radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]), occupancy_grid=grid
-    )
-    full = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), **common)
-    exact = render_rays(
-        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
-        termination_threshold=0.0, wave_steps=wave_steps, **common,
+    return render_rays(
+        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s), radius=1.0, step_size=step,
+        background_color=torch.tensor([0.2, 0.3, 0.4]), occupancy_grid=grid, **options,
     )  # fmt: skip
+
+
+@pytest.mark.parametrize("wave_steps", [1, 4, 7, 64])
+def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
+    full = render_sphere_in_grid()
+    exact = render_sphere_in_grid(termination_threshold=0.0, wave_steps=wave_steps)
     for key in ("rgb", "opacity", "depth", "normal"):
         torch.testing.assert_close(getattr(exact, key), getattr(full, key), rtol=1e-5, atol=1e-5)
     threshold = 1e-4
-    terminated = render_rays(
-        origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
-        termination_threshold=threshold, wave_steps=wave_steps, **common,
-    )  # fmt: skip
+    terminated = render_sphere_in_grid(termination_threshold=threshold, wave_steps=wave_steps)
     # Colours are at most 1 and the background fill too: the dropped light is below the threshold.
     assert (terminated.rgb - full.rgb).abs().max() <= threshold + 1e-6
     assert (terminated.opacity - full.opacity).abs().max() <= threshold + 1e-6
@@ -662,17 +661,8 @@ def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
 
 
 def test_short_waves_shade_fewer_samples_behind_the_surface_for_the_same_pixels():
-    step, inv_s = DIAGONAL_STEP, 2000.0
-    origins, directions = camera_rays(24)
-    grid = sphere_grid(step, inv_s, resolution=64)
-    common = dict(
-        radius=1.0, step_size=step, background_color=torch.tensor([0.2, 0.3, 0.4]), occupancy_grid=grid,
-        termination_threshold=1e-4,
-    )  # fmt: skip
-    long_waves = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
-                             wave_steps=64, **common)  # fmt: skip
-    short_waves = render_rays(origins, directions, sphere_sdf, position_colour, torch.tensor(inv_s),
-                              wave_steps=4, **common)  # fmt: skip
+    long_waves = render_sphere_in_grid(termination_threshold=1e-4, wave_steps=64)
+    short_waves = render_sphere_in_grid(termination_threshold=1e-4, wave_steps=4)
     # Both stop a ray within a wave of its transmittance falling below the threshold, so the pixels
     # agree to the threshold; the short waves stop within 4 samples instead of up to 64.
     assert (short_waves.rgb - long_waves.rgb).abs().max() <= 1e-4 + 1e-6
