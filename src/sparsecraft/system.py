@@ -237,10 +237,10 @@ class SparseCraftSystem(L.LightningModule):
         # No finiteness test here (a host sync on CUDA every step): a non-finite loss gives non-finite
         # gradients, which on_before_optimizer_step catches; it names the term from step_terms.
         self.step_terms = {name: value.detach() for name, value in weighted.items()}
-        self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
-        # The other scalars only on the steps the logger writes: each self.log costs ~0.1 ms of Python,
-        # a few percent of a CPU step.
+        # Scalars only on the steps the logger writes: each self.log call walks Lightning's result
+        # collection (~0.3 ms of Python), several percent of a CPU step.
         if step % self.trainer.log_every_n_steps == 0:
+            self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
             for name, value in terms.items():
                 self.log(f"train/{name}", value.detach(), on_step=True)
             psnr = -10 * torch.log10(((out.rgb - rays.rgb) ** 2).mean().detach())

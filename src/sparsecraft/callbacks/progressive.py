@@ -53,8 +53,9 @@ class ProgressiveSchedule(L.Callback):
         eps = self.eps_at(step)
         background = None if self.background_levels is None else self.background_levels(step)
         pl_module.model.set_progress(self.sdf_levels(step), background, eps)
-        pl_module.log("train/active_levels", float(self.sdf_levels(step)), on_step=True)
-        pl_module.log("train/fd_eps", eps, on_step=True)
+        if step % trainer.log_every_n_steps == 0:  # a self.log call costs more than the step's other Python
+            pl_module.log("train/active_levels", float(self.sdf_levels(step)), on_step=True)
+            pl_module.log("train/fd_eps", eps, on_step=True)
         datamodule = getattr(trainer, "datamodule", None)
         due = step % self.pool_every_n_steps == 0 or not self._pool_ready
         if datamodule is not None and getattr(datamodule, "taylor_pool", None) is not None and due:
