@@ -86,6 +86,23 @@ class PlaneSweepConfig(DenseStereoConfig):
 
 
 @dataclass
+class SweepProblem:
+    """What one reference view's sweep matches: reference (H, W) gray in [0, 1]; sources (S, H', W') gray;
+    ref_intrinsics (3, 3); src_intrinsics (S, 3, 3); ref_to_src (S, 4, 4) rigid transforms from reference
+    to source camera coordinates; near, far (H, W) per-pixel depth bounds; candidate (H, W) bool, pixels
+    worth matching."""
+
+    reference: torch.Tensor
+    sources: torch.Tensor
+    ref_intrinsics: torch.Tensor
+    src_intrinsics: torch.Tensor
+    ref_to_src: torch.Tensor
+    near: torch.Tensor
+    far: torch.Tensor
+    candidate: torch.Tensor
+
+
+@dataclass
 class DepthEstimate:
     """One reference view's sweep result. depth, score: (H, W) float32; valid: (H, W) bool."""
 
@@ -96,23 +113,10 @@ class DepthEstimate:
     inverse_step: float = 0.0
 
 
-def plane_sweep_depth(
-    reference: torch.Tensor,
-    sources: torch.Tensor,
-    ref_intrinsics: torch.Tensor,
-    src_intrinsics: torch.Tensor,
-    ref_to_src: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
-    candidate: torch.Tensor,
-    cfg: PlaneSweepConfig,
-) -> DepthEstimate:
-    """Winner-take-all ZNCC plane sweep for one reference view.
-
-    reference: (H, W) gray in [0, 1]; sources: (S, H', W') gray; ref_intrinsics: (3, 3);
-    src_intrinsics: (S, 3, 3); ref_to_src: (S, 4, 4) rigid transforms from reference to source camera
-    coordinates; near, far: (H, W) per-pixel depth bounds; candidate: (H, W) bool, pixels worth matching.
-    """
+def plane_sweep_depth(problem: SweepProblem, cfg: PlaneSweepConfig) -> DepthEstimate:
+    """Winner-take-all ZNCC plane sweep for one reference view (shapes: see SweepProblem)."""
+    reference, sources, candidate = problem.reference, problem.sources, problem.candidate
+    near, far = problem.near, problem.far
     device = reference.device
     height, width = reference.shape
     num_src, src_h, src_w = sources.shape
@@ -124,9 +128,7 @@ def plane_sweep_depth(
 
     z_min = float(near[candidate].min())
     z_max = float(far[candidate].max())
-    num_depths = cfg.num_depths or _auto_num_depths(
-        ref_intrinsics, src_intrinsics, ref_to_src, near, far, candidate, cfg
-    )
+    num_depths = cfg.num_depths or _auto_num_depths(problem, cfg)
     # Uniform in inverse depth: equal steps in disparity, which is what the parabola fit assumes.
     inverse_depths = torch.linspace(1.0 / z_max, 1.0 / z_min, num_depths, dtype=torch.float64, device=device)
     inverse_step = float(inverse_depths[1] - inverse_depths[0]) if num_depths > 1 else 0.0
@@ -134,9 +136,9 @@ def plane_sweep_depth(
     # Plane z = d in reference coordinates maps pixel p to K_s (R p_cam d + t) ~ A p + b / d.
     pixels = pixel_grid(height, width, dtype=torch.float64, device=device)
     homogeneous = torch.cat([pixels, torch.ones_like(pixels[..., :1])], dim=-1)
-    rotation, translation = ref_to_src[:, :3, :3], ref_to_src[:, :3, 3]
-    a_matrix = src_intrinsics @ rotation @ torch.linalg.inv(ref_intrinsics)  # (S, 3, 3)
-    b_vector = (src_intrinsics @ translation[..., None])[..., 0]  # (S, 3)
+    rotation, translation = problem.ref_to_src[:, :3, :3], problem.ref_to_src[:, :3, 3]
+    a_matrix = problem.src_intrinsics @ rotation @ torch.linalg.inv(problem.ref_intrinsics)  # (S, 3, 3)
+    b_vector = (problem.src_intrinsics @ translation[..., None])[..., 0]  # (S, 3)
     rotated = torch.einsum("sij,hwj->shwi", a_matrix, homogeneous).float()  # (S, H, W, 3)
     b_vector = b_vector.float()
 
@@ -339,28 +341,21 @@ def refine_slanted(
     return new_depth, new_score, converged
 
 
-def _auto_num_depths(
-    ref_intrinsics: torch.Tensor,
-    src_intrinsics: torch.Tensor,
-    ref_to_src: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
-    candidate: torch.Tensor,
-    cfg: PlaneSweepConfig,
-) -> int:
+def _auto_num_depths(problem: SweepProblem, cfg: PlaneSweepConfig) -> int:
     """Planes needed so that consecutive ones move a pixel by about ``depth_step_px`` in the sources."""
-    rows, cols = torch.nonzero(candidate, as_tuple=True)
+    rows, cols = torch.nonzero(problem.candidate, as_tuple=True)
     stride = max(1, rows.numel() // 2000)
     rows, cols = rows[::stride], cols[::stride]
     pixels = torch.stack([cols + 0.5, rows + 0.5, torch.ones_like(rows, dtype=torch.float64)], dim=-1).to(
         torch.float64
     )
-    rays = pixels @ torch.linalg.inv(ref_intrinsics).T  # z = 1
+    rays = pixels @ torch.linalg.inv(problem.ref_intrinsics).T  # z = 1
     spans = []
-    for bound in (near[rows, cols], far[rows, cols]):
+    ref_to_src = problem.ref_to_src
+    for bound in (problem.near[rows, cols], problem.far[rows, cols]):
         cam = rays * bound[:, None]
         src = cam[None] @ ref_to_src[:, :3, :3].transpose(1, 2) + ref_to_src[:, None, :3, 3]
-        pix = src @ src_intrinsics.transpose(1, 2)
+        pix = src @ problem.src_intrinsics.transpose(1, 2)
         spans.append(pix[..., :2] / pix[..., 2:].clamp_min(1e-8))
     length = (spans[0] - spans[1]).norm(dim=-1).max()
     count = math.ceil(float(length) / cfg.depth_step_px) + 1
@@ -407,17 +402,10 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
             if masks is not None:
                 small = F.interpolate(masks[ref][None, None].float(), size=(sweep_h, sweep_w), mode="area")
                 hit_s = hit_s & (small[0, 0] > 0)
-            coarse = plane_sweep_depth(
-                sweep_gray[ref],
-                sweep_gray[src],
-                sweep_k[ref],
-                sweep_k[src],
-                ref_to_src,
-                near_s,
-                far_s,
-                hit_s,
-                cfg,
+            problem = SweepProblem(
+                sweep_gray[ref], sweep_gray[src], sweep_k[ref], sweep_k[src], ref_to_src, near_s, far_s, hit_s
             )
+            coarse = plane_sweep_depth(problem, cfg)
 
             def upsample(tensor: torch.Tensor) -> torch.Tensor:
                 return F.interpolate(tensor[None, None].float(), size=(height, width), mode="nearest")[0, 0]
@@ -426,9 +414,10 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
             coarse_ok = upsample(coarse.valid) > 0.5
             coarse_ok &= candidate & (texture[ref] >= cfg.min_texture_std) & (depth >= near) & (depth <= far)
         else:
-            coarse = plane_sweep_depth(
-                gray[ref], gray[src], intrinsics[ref], intrinsics[src], ref_to_src, near, far, candidate, cfg
+            problem = SweepProblem(
+                gray[ref], gray[src], intrinsics[ref], intrinsics[src], ref_to_src, near, far, candidate
             )
+            coarse = plane_sweep_depth(problem, cfg)
             depth, score, coarse_ok = coarse.depth, coarse.score, coarse.valid
         active = coarse_ok & (score >= cfg.coarse_min_ncc)
         refine_started = time.perf_counter()
