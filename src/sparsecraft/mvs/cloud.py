@@ -1,5 +1,6 @@
-"""The cue cloud every MVS backend produces, and the similarity transform between the scene and world
-frames (shared by the backends, the cache and the data module, so it sits below all of them)."""
+"""The cue cloud every MVS backend produces, the settings every backend has, and the similarity transform
+between the scene and world frames (shared by the backends, the cache and the data module, so it sits below
+all of them)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,21 @@ import torch
 
 if TYPE_CHECKING:
     from sparsecraft.scene.scene import Scene
+
+
+@dataclass
+class BackendConfig:
+    """Settings every MVS backend has, the ones ``extract_cues`` reads besides the backend's own.
+
+    backend: the registered name of the backend (each config's default is its own). min_points: fewer
+    points than this raise MVSError. cache_dir: the cue cache (None: no cache). radius: the object's
+    bounding sphere in the scene frame; points outside it are dropped.
+    """
+
+    backend: str
+    min_points: int = 1000
+    cache_dir: str | None = None
+    radius: float = 1.0
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from sparsecraft.errors import MVSError
+from sparsecraft.mvs.cloud import BackendConfig
 
 if TYPE_CHECKING:
     import pycolmap
@@ -32,7 +33,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class ColmapSparseConfig:
+class ColmapSparseConfig(BackendConfig):
     """Settings of ``colmap_sparse`` (SIFT + known-pose triangulation; a few hundred to thousands of points).
 
     max_num_features / estimate_affine_shape / domain_size_pooling: SIFT extraction. guided_matching: match
@@ -43,8 +44,6 @@ class ColmapSparseConfig:
 
     backend: str = "colmap_sparse"
     min_points: int = 50
-    cache_dir: str | None = None
-    radius: float = 1.0
     max_num_features: int = 8192
     estimate_affine_shape: bool = False
     domain_size_pooling: bool = False

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from sparsecraft.cpp_extensions import load_cpp_extension
+from sparsecraft.mvs.cloud import BackendConfig
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 
 if TYPE_CHECKING:
@@ -27,31 +28,28 @@ MIN_WINDOW_STD = MIN_WINDOW_VARIANCE**0.5
 
 
 @dataclass
-class DenseStereoConfig:
-    """Settings shared by the built-in dense stereo backends (``planesweep``, ``patchmatch``).
+class DenseStereoConfig(BackendConfig):
+    """Settings shared by the built-in dense stereo backends (``planesweep``, ``patchmatch``), beyond those
+    of every backend (BackendConfig).
 
-    min_points: fewer points than this raise MVSError. cache_dir: the cue cache (None: no cache).
     min_texture_std: reference windows whose intensity standard deviation is below this (intensities in
         [0, 1]) are textureless and rejected.
     max_reproj_px / max_relative_depth / min_consistent: geometric consistency of the fusion, a pixel's
         point must be reproduced by at least ``min_consistent`` other views' depth maps within these
         tolerances. voxel_size: duplicate-merging voxel in scene units; None uses half the median pixel
         footprint.
-    radius: the object's bounding sphere in the scene frame. use_masks: restrict to the scene's masks.
+    use_masks: restrict to the scene's masks.
     device: torch device; None uses the scene images' device.
     num_threads: torch CPU threads while the backend runs; None: torch's setting capped to the cores idle
         right now (at least 1), because multi-threaded tensor operations stall badly on CPUs that other
         busy processes share (measured: 120 s with 2 threads vs 19 s with 1 on a loaded 2-core machine).
     """
 
-    min_points: int = 1000
-    cache_dir: str | None = None
     min_texture_std: float = 0.005
     max_reproj_px: float = 1.0
     max_relative_depth: float = 0.01
     min_consistent: int = 1
     voxel_size: float | None = None
-    radius: float = 1.0
     use_masks: bool = False
     device: str | None = None
     num_threads: int | None = None

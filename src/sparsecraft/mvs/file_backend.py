@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from sparsecraft.errors import ConfigError, MVSError
-from sparsecraft.mvs.cloud import transform_cloud
+from sparsecraft.mvs.cloud import BackendConfig, transform_cloud
 
 if TYPE_CHECKING:
     from sparsecraft.scene.scene import Scene
@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class FileConfig:
+class FileConfig(BackendConfig):
     """Settings of the ``file`` backend.
 
     path: the PLY file, in the scene's WORLD frame (e.g. COLMAP's fused.ply of the same data).
@@ -31,8 +31,6 @@ class FileConfig:
     path: str = ""
     backend: str = "file"
     min_points: int = 100
-    cache_dir: str | None = None
-    radius: float = 1.0
     normal_knn: int = 16
     recompute_normals: bool = False
     recompute_colours: bool = False
