@@ -17,7 +17,7 @@ import trimesh
 from omegaconf import OmegaConf
 from PIL import Image
 
-from sparsecraft.eval.chamfer import rasterize_first_hit
+from sparsecraft.eval.chamfer import CameraViews, rasterize_first_hit
 from sparsecraft.scene.synthetic import camera_layout, make_synthetic_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,7 +26,8 @@ LIGHT = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
 
 def shade_mesh(vertices: np.ndarray, faces: np.ndarray, intrinsics, scene_to_camera, height: int, width: int):
     """Grey Lambertian image (H, W, 3) uint8 of a mesh seen from one camera (two-sided lighting)."""
-    face_index, _ = rasterize_first_hit(vertices, faces, intrinsics, scene_to_camera, height, width)
+    view = CameraViews(intrinsics, scene_to_camera, height, width)
+    face_index, _ = rasterize_first_hit(vertices, faces, view)
     corners = vertices[faces]
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-12)

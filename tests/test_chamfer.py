@@ -9,6 +9,7 @@ import trimesh
 
 from sparsecraft.errors import EvaluationError
 from sparsecraft.eval.chamfer import (
+    CameraViews,
     chamfer,
     nearest_distances,
     rasterize_first_hit,
@@ -98,9 +99,8 @@ def occluding_scene():
 def test_rasterised_first_hit_equals_brute_force_ray_casting():
     mesh, intrinsics, world_to_camera = occluding_scene()
     height, width = 32, 40
-    face_buffer, depth_buffer = rasterize_first_hit(
-        mesh.vertices, mesh.faces, intrinsics, world_to_camera, height, width
-    )
+    view = CameraViews(intrinsics, world_to_camera, height, width)
+    face_buffer, depth_buffer = rasterize_first_hit(mesh.vertices, mesh.faces, view)
     origins, directions = image_rays(intrinsics, world_to_camera, height, width)
     origins = origins.reshape(-1, 3).double().numpy()
     directions = directions.reshape(-1, 3).double().numpy()
@@ -109,9 +109,7 @@ def test_rasterised_first_hit_equals_brute_force_ray_casting():
     assert np.mean(face_buffer.reshape(-1) == expected) > 0.995  # ties on shared edges may differ
     assert np.all(np.isinf(depth_buffer[face_buffer < 0]))
     # Chunking the candidate pixels does not change the answer.
-    small_chunks, _ = rasterize_first_hit(
-        mesh.vertices, mesh.faces, intrinsics, world_to_camera, height, width, chunk=50
-    )
+    small_chunks, _ = rasterize_first_hit(mesh.vertices, mesh.faces, view, chunk=50)
     assert np.array_equal(small_chunks, face_buffer)
 
 
@@ -120,7 +118,9 @@ def test_depth_buffer_is_the_distance_along_the_optical_axis():
     vertices = np.array([[-1, -1, 2], [1, -1, 2], [1, 1, 2], [-1, 1, 2]], dtype=float)
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     intrinsics = intrinsics_matrix(10.0, 10.0, 8.0, 8.0)
-    face_buffer, depth_buffer = rasterize_first_hit(vertices, faces, intrinsics, torch.eye(4), 16, 16)
+    face_buffer, depth_buffer = rasterize_first_hit(
+        vertices, faces, CameraViews(intrinsics, torch.eye(4), 16, 16)
+    )
     covered = face_buffer >= 0
     # The square spans +-5 pixels around the centre: 10 x 10 pixel centres.
     assert covered.sum() == 100 and np.allclose(depth_buffer[covered], 2.0)
@@ -144,13 +144,11 @@ def test_visible_surface_points_are_front_facing_unoccluded_and_cover_the_visibl
     world_to_camera = look_at(torch.tensor([[0.0, 0.0, 3.0]]), torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))
     intrinsics = intrinsics_matrix(400.0, 400.0, 128.0, 128.0)
     n_points = 20_000
+    views = CameraViews(intrinsics, world_to_camera, 256, 256)
     points, faces = visible_surface_points(
         mesh.vertices,
         mesh.faces,
-        intrinsics,
-        world_to_camera,
-        256,
-        256,
+        views,
         n_points=n_points,
         seed=4,
         return_face_index=True,
@@ -171,10 +169,7 @@ def test_visible_surface_points_are_front_facing_unoccluded_and_cover_the_visibl
     culled, culled_faces = visible_surface_points(
         mesh.vertices,
         mesh.faces,
-        intrinsics,
-        world_to_camera,
-        256,
-        256,
+        views,
         n_points=n_points,
         seed=4,
         cull_back_faces=True,

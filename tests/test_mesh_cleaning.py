@@ -7,7 +7,7 @@ import torch
 import trimesh
 
 from sparsecraft.callbacks.mesh_export import clean_mesh
-from sparsecraft.eval.chamfer import visible_faces
+from sparsecraft.eval.chamfer import CameraViews, visible_faces
 from sparsecraft.eval.dtu_clean import faces_hit_in_masks
 from sparsecraft.export.mesh import Mesh
 from sparsecraft.scene.cameras import camera_centres, intrinsics_matrix, look_at
@@ -19,7 +19,7 @@ def test_every_seen_face_of_a_dense_mesh_is_kept_where_one_ray_per_pixel_keeps_f
     sphere = trimesh.creation.icosphere(subdivisions=6, radius=0.5)
     world_to_camera = look_at(torch.tensor([[0.0, 0.0, 3.0]]), torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))
     intrinsics = intrinsics_matrix(120.0, 120.0, 32.0, 32.0)
-    seen = visible_faces(sphere.vertices, sphere.faces, intrinsics, world_to_camera, 64, 64)
+    seen = visible_faces(sphere.vertices, sphere.faces, CameraViews(intrinsics, world_to_camera, 64, 64))
 
     centre = camera_centres(world_to_camera)[0].numpy()
     to_camera = centre - sphere.triangles_center
@@ -61,10 +61,7 @@ def test_clean_mesh_removes_a_planted_floater_and_keeps_the_seen_object():
     seen = visible_faces(
         object_mesh.vertices,
         object_mesh.faces,
-        scene.intrinsics,
-        scene.scene_to_camera,
-        scene.height,
-        scene.width,
+        CameraViews(scene.intrinsics, scene.scene_to_camera, scene.height, scene.width),
         masks=list(masks),
     )
     assert kept[: len(object_mesh.faces)][seen].mean() > 0.95

@@ -8,6 +8,7 @@ package attribute of the same name would shadow their modules (``import sparsecr
 from __future__ import annotations
 
 from sparsecraft.eval.chamfer import (
+    CameraViews,
     nearest_distances,
     rasterize_first_hit,
     sample_mesh_surface,
@@ -19,6 +20,7 @@ from sparsecraft.eval.image_metrics import lpips, psnr, regnerf_average, ssim
 from sparsecraft.eval.lpips_vgg import LpipsVGG, load_lpips_vgg
 
 __all__ = [
+    "CameraViews",
     "CleanedMesh",
     "LpipsVGG",
     "clean_dtu_mesh",

@@ -11,6 +11,7 @@ the camera plane are skipped: every mesh evaluated here lies in front of its cam
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -162,6 +163,20 @@ def chamfer(
 # --- visibility ---------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class CameraViews:
+    """Pinhole cameras of one image size, looking at a mesh from its frame (the scene frame).
+
+    intrinsics: (N, 3, 3) OpenCV, or (3, 3) shared by every view; scene_to_camera: (N, 4, 4), or (4, 4)
+    for one view; height, width: the images' size in pixels.
+    """
+
+    intrinsics: torch.Tensor | ArrayLike
+    scene_to_camera: torch.Tensor | ArrayLike
+    height: int
+    width: int
+
+
 def _camera_arrays(
     intrinsics: torch.Tensor | ArrayLike, world_to_camera: torch.Tensor | ArrayLike
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,21 +199,19 @@ def _camera_arrays(
 def rasterize_first_hit(
     vertices: torch.Tensor | ArrayLike,
     faces: torch.Tensor | ArrayLike,
-    intrinsics: torch.Tensor | ArrayLike,
-    world_to_camera: torch.Tensor | ArrayLike,
-    height: int,
-    width: int,
+    view: CameraViews,
     chunk: int = RASTER_CHUNK,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Face index and depth of the first surface hit by the ray through every pixel centre.
 
-    vertices: (V, 3); faces: (F, 3); intrinsics: (3, 3) OpenCV; world_to_camera: (4, 4) (from the frame
-    of ``vertices``). Pixel (row i, col j) has centre (j + 0.5, i + 0.5).
+    vertices: (V, 3); faces: (F, 3); view: one camera, intrinsics (3, 3) and scene_to_camera (4, 4) from
+    the frame of ``vertices``. Pixel (row i, col j) has centre (j + 0.5, i + 0.5).
     Returns face_index (H, W) int64 with -1 where no face is hit, and depth (H, W) along the optical axis
     (+inf where nothing is hit). Ties in depth go to the smaller face index.
     """
     vertices, faces = _mesh_arrays(vertices, faces)
-    intrinsics, world_to_camera = _camera_arrays(intrinsics, world_to_camera)
+    intrinsics, world_to_camera = _camera_arrays(view.intrinsics, view.scene_to_camera)
+    height, width = view.height, view.width
     points = torch.from_numpy(vertices)
     camera_points = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
     depth_v = camera_points[:, 2]
@@ -291,10 +304,9 @@ def project_to_pixels(
     return (camera_points @ k.T)[:, :2] / safe[:, None], depth
 
 
-def _camera_stack(
-    intrinsics: torch.Tensor | ArrayLike, scene_to_camera: torch.Tensor | ArrayLike
-) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3, 3) intrinsics and (N, 4, 4) poses as float64 arrays; one (3, 3) intrinsics is shared."""
+def _camera_stack(views: CameraViews) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3, 3) intrinsics and (N, 4, 4) poses of ``views`` as float64 arrays."""
+    scene_to_camera, intrinsics = views.scene_to_camera, views.intrinsics
     scene_to_camera = np.asarray(
         scene_to_camera.detach().cpu() if isinstance(scene_to_camera, torch.Tensor) else scene_to_camera,
         dtype=np.float64,
@@ -314,12 +326,9 @@ def _camera_stack(
 def surface_points_seen(
     vertices: torch.Tensor | ArrayLike,
     faces: torch.Tensor | ArrayLike,
+    views: CameraViews,
     points: np.ndarray,
     point_faces: np.ndarray,
-    intrinsics: torch.Tensor | ArrayLike,
-    scene_to_camera: torch.Tensor | ArrayLike,
-    height: int,
-    width: int,
     masks: Sequence[torch.Tensor | ArrayLike] | np.ndarray | torch.Tensor | None = None,
     relative_depth_tolerance: float = 5e-3,
     cull_back_faces: bool = False,
@@ -336,17 +345,17 @@ def surface_points_seen(
     of an occluding edge or silhouette, points of back faces can pass; ``cull_back_faces`` (for meshes
     with outward, consistently oriented faces) rejects points whose own face looks away from the camera.
 
-    vertices: (V, 3); faces: (F, 3); points: (P, 3) on the mesh; point_faces: (P,) the face of each point;
-    intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4); masks: None or N bool (H, W).
-    Returns (P,) int64.
+    vertices: (V, 3); faces: (F, 3); views: N cameras; points: (P, 3) on the mesh; point_faces: (P,) the
+    face of each point; masks: None or N bool (views.height, views.width). Returns (P,) int64.
     """
     vertices, faces = _mesh_arrays(vertices, faces)
-    intrinsics, scene_to_camera = _camera_stack(intrinsics, scene_to_camera)
+    intrinsics, scene_to_camera = _camera_stack(views)
+    height, width = views.height, views.width
     if masks is not None and len(masks) != len(scene_to_camera):
         raise EvaluationError(f"{len(masks)} masks for {len(scene_to_camera)} camera poses")
     seen = np.zeros(len(points), dtype=np.int64)
     for view, (k_matrix, w2c) in enumerate(zip(intrinsics, scene_to_camera)):
-        face_buffer, _ = rasterize_first_hit(vertices, faces, k_matrix, w2c, height, width)
+        face_buffer, _ = rasterize_first_hit(vertices, faces, CameraViews(k_matrix, w2c, height, width))
         pixels, depth = project_to_pixels(points, k_matrix, w2c)
         col, row = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
         in_image = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
@@ -376,10 +385,7 @@ def surface_points_seen(
 def visible_surface_points(
     vertices: torch.Tensor | ArrayLike,
     faces: torch.Tensor | ArrayLike,
-    intrinsics: torch.Tensor | ArrayLike,
-    scene_to_camera: torch.Tensor | ArrayLike,
-    height: int,
-    width: int,
+    views: CameraViews,
     n_points: int | None = 200_000,
     density: float | None = None,
     seed: int = 0,
@@ -393,7 +399,7 @@ def visible_surface_points(
     :func:`sample_mesh_surface` (``n_points`` or ``density``), each sample tested with
     :func:`surface_points_seen`.
 
-    vertices: (V, 3); faces: (F, 3); intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4).
+    vertices: (V, 3); faces: (F, 3); views: N cameras.
     Returns points (P, 3) (and their faces (P,) with ``return_face_index``).
     """
     points, point_faces = sample_mesh_surface(
@@ -407,12 +413,9 @@ def visible_surface_points(
     seen = surface_points_seen(
         vertices,
         faces,
+        views,
         points,
         point_faces,
-        intrinsics,
-        scene_to_camera,
-        height,
-        width,
         relative_depth_tolerance=relative_depth_tolerance,
         cull_back_faces=cull_back_faces,
     )
@@ -423,10 +426,7 @@ def visible_surface_points(
 def visible_faces(
     vertices: torch.Tensor | ArrayLike,
     faces: torch.Tensor | ArrayLike,
-    intrinsics: torch.Tensor | ArrayLike,
-    scene_to_camera: torch.Tensor | ArrayLike,
-    height: int,
-    width: int,
+    views: CameraViews,
     masks: Sequence[torch.Tensor | ArrayLike] | np.ndarray | torch.Tensor | None = None,
     min_views: int = 1,
     relative_depth_tolerance: float = 5e-3,
@@ -436,8 +436,8 @@ def visible_faces(
     A per-face test (:func:`surface_points_seen` on the centroids), so a face smaller than a pixel is
     kept when it is seen, unlike a cull by one ray per pixel, which keeps only the faces that some pixel
     centre happens to hit (at 400x300 most faces of a 512^3 mesh).
-    vertices: (V, 3); faces: (F, 3); intrinsics: (N, 3, 3) or (3, 3); scene_to_camera: (N, 4, 4); masks:
-    None or N bool (height, width). Returns (F,) bool.
+    vertices: (V, 3); faces: (F, 3); views: N cameras; masks: None or N bool (views.height, views.width).
+    Returns (F,) bool.
     """
     vertices, faces = _mesh_arrays(vertices, faces)
     if len(faces) == 0:
@@ -446,12 +446,9 @@ def visible_faces(
     seen = surface_points_seen(
         vertices,
         faces,
+        views,
         centroids,
         np.arange(len(faces)),
-        intrinsics,
-        scene_to_camera,
-        height,
-        width,
         masks=masks,
         relative_depth_tolerance=relative_depth_tolerance,
     )
@@ -483,10 +480,10 @@ def synthetic_mesh_scores(
 
     intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4) of the training views.
     """
-    camera_args = (intrinsics, scene_to_camera, height, width)
-    pred_seen = visible_surface_points(pred_vertices, pred_faces, *camera_args, n_points=n_points, seed=1)
+    views = CameraViews(intrinsics, scene_to_camera, height, width)
+    pred_seen = visible_surface_points(pred_vertices, pred_faces, views, n_points=n_points, seed=1)
     pred_all = sample_mesh_surface(pred_vertices, pred_faces, n=n_points, seed=2)
-    gt_seen = visible_surface_points(gt_vertices, gt_faces, *camera_args, n_points=n_points, seed=3)
+    gt_seen = visible_surface_points(gt_vertices, gt_faces, views, n_points=n_points, seed=3)
     gt_all = sample_mesh_surface(gt_vertices, gt_faces, n=n_points, seed=4)
     return distance_scores(
         nearest_distances(pred_seen, gt_all), nearest_distances(gt_seen, pred_all), max_dist, thresholds

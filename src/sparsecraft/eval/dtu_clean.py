@@ -23,6 +23,7 @@ import trimesh
 
 from sparsecraft.errors import CameraError, EvaluationError
 from sparsecraft.eval.chamfer import (
+    CameraViews,
     _mesh_arrays,
     _points_array,
     project_to_pixels,
@@ -175,7 +176,8 @@ def faces_hit_in_masks(
     for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
         height, width = mask.shape
         if backend == "raster":
-            face_buffer, _ = rasterize_first_hit(vertices, faces, intrinsics, world_to_camera, height, width)
+            view = CameraViews(intrinsics, world_to_camera, height, width)
+            face_buffer, _ = rasterize_first_hit(vertices, faces, view)
             first = face_buffer[mask]
         else:
             origins, directions = image_rays(
@@ -203,7 +205,8 @@ def faces_seen_in_masks(
     seen = np.zeros(len(faces), dtype=bool)
     for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
         height, width = mask.shape
-        seen |= visible_faces(vertices, faces, intrinsics, world_to_camera[None], height, width, masks=[mask])
+        views = CameraViews(intrinsics, world_to_camera[None], height, width)
+        seen |= visible_faces(vertices, faces, views, masks=[mask])
     return seen
 
 
