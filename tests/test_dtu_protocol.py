@@ -17,6 +17,7 @@ from sparsecraft.eval.dtu import (
     sample_mesh_dtu,
 )
 from sparsecraft.eval.dtu_clean import (
+    MaskedViews,
     clean_dtu_mesh,
     dilate_masks,
     dtu_projections,
@@ -266,10 +267,9 @@ def test_embree_and_raster_ray_culls_agree():
     mesh, _, masks, projections, _ = synthetic_cleaning_scene()
     from sparsecraft.eval.dtu_clean import _cameras_from_projections
 
-    cameras = _cameras_from_projections(projections)
-    dilated = dilate_masks(masks)
-    raster = faces_hit_in_masks(mesh.vertices, mesh.faces, dilated, cameras, backend="raster")
-    embree = faces_hit_in_masks(mesh.vertices, mesh.faces, dilated, cameras, backend="embree")
+    views = MaskedViews(dilate_masks(masks), _cameras_from_projections(projections))
+    raster = faces_hit_in_masks(mesh.vertices, mesh.faces, views, backend="raster")
+    embree = faces_hit_in_masks(mesh.vertices, mesh.faces, views, backend="embree")
     assert np.mean(raster == embree) > 0.99
 
 

@@ -8,7 +8,7 @@ import trimesh
 
 from sparsecraft.callbacks.mesh_export import clean_mesh
 from sparsecraft.eval.chamfer import CameraViews, visible_faces
-from sparsecraft.eval.dtu_clean import faces_hit_in_masks
+from sparsecraft.eval.dtu_clean import MaskedViews, faces_hit_in_masks
 from sparsecraft.export.mesh import Mesh
 from sparsecraft.scene.cameras import camera_centres, intrinsics_matrix, look_at
 from sparsecraft.scene.synthetic import make_synthetic_scene
@@ -29,8 +29,7 @@ def test_every_seen_face_of_a_dense_mesh_is_kept_where_one_ray_per_pixel_keeps_f
     one_ray_per_pixel = faces_hit_in_masks(
         sphere.vertices,
         sphere.faces,
-        [np.ones((64, 64), dtype=bool)],
-        [(intrinsics.numpy(), world_to_camera[0].numpy())],
+        MaskedViews([np.ones((64, 64), dtype=bool)], [(intrinsics.numpy(), world_to_camera[0].numpy())]),
         backend="raster",
     )
     assert one_ray_per_pixel[cosine > 0.2].mean() < 0.2

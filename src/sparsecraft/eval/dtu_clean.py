@@ -10,7 +10,7 @@ an option without rtree, which is not a dependency.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -117,22 +117,34 @@ def _cameras_from_projections(projections: ArrayLike) -> list[tuple[np.ndarray, 
     return cameras
 
 
-def vertex_mask_counts(
-    vertices: torch.Tensor | ArrayLike,
-    masks: Sequence[np.ndarray],
-    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
-) -> np.ndarray:
-    """In how many views each vertex projects inside the (dilated) mask. vertices: (V, 3); masks: N
-    bool (H_i, W_i); cameras: N (K (3, 3), world_to_camera (4, 4)). Returns (V,) int64.
+@dataclass(frozen=True)
+class MaskedViews:
+    """The views that clean a mesh: each one's (dilated) mask and camera, each view of its own size.
+
+    masks: N bool (H_i, W_i); cameras: N (K (3, 3), world_to_camera (4, 4)) from the mesh's frame.
+    """
+
+    masks: Sequence[np.ndarray]
+    cameras: Sequence[tuple[np.ndarray, np.ndarray]]
+
+    def each(self) -> Iterator[tuple[np.ndarray, CameraViews]]:
+        """Every view's mask (H_i, W_i) and its camera, as one :class:`CameraViews` of the mask's size."""
+        for mask, (intrinsics, world_to_camera) in zip(self.masks, self.cameras):
+            height, width = mask.shape
+            yield mask, CameraViews(intrinsics, world_to_camera, height, width)
+
+
+def vertex_mask_counts(vertices: torch.Tensor | ArrayLike, views: MaskedViews) -> np.ndarray:
+    """In how many of ``views`` each vertex (V, 3) projects inside the mask. Returns (V,) int64.
 
     A vertex counts in a view when it lies in front of the camera and its pixel (floor of the projection,
     pixel centres at +0.5) is inside the image and the mask.
     """
     vertices = _points_array(vertices, "vertices")
     counts = np.zeros(len(vertices), dtype=np.int64)
-    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
-        height, width = mask.shape
-        pixels, depth = project_to_pixels(vertices, intrinsics, world_to_camera)
+    for mask, view in views.each():
+        height, width = view.height, view.width
+        pixels, depth = project_to_pixels(vertices, view.intrinsics, view.scene_to_camera)
         col, row = np.floor(pixels[:, 0]), np.floor(pixels[:, 1])
         in_image = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
         row_i = row.clip(0, height - 1).astype(np.int64)
@@ -158,14 +170,13 @@ def ray_backend(backend: str = "auto") -> str:
 def faces_hit_in_masks(
     vertices: torch.Tensor | ArrayLike,
     faces: torch.Tensor | ArrayLike,
-    masks: Sequence[np.ndarray],
-    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+    views: MaskedViews,
     backend: str = "auto",
 ) -> np.ndarray:
-    """Faces hit first by at least one ray through a mask pixel centre of any view.
+    """Faces hit first by at least one ray through a mask pixel centre of any of ``views``.
 
-    vertices: (V, 3); faces: (F, 3); masks: N bool (H_i, W_i); cameras: N (K, world_to_camera).
-    Returns (F,) bool. Rays that hit nothing (-1) are ignored explicitly, not by position.
+    vertices: (V, 3); faces: (F, 3). Returns (F,) bool. Rays that hit nothing (-1) are ignored
+    explicitly, not by position.
     """
     vertices, faces = _mesh_arrays(vertices, faces)
     hit = np.zeros(len(faces), dtype=bool)
@@ -173,18 +184,16 @@ def faces_hit_in_masks(
         return hit
     backend = ray_backend(backend)
     mesh = trimesh.Trimesh(vertices, faces, process=False) if backend == "embree" else None
-    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
-        height, width = mask.shape
+    for mask, view in views.each():
         if backend == "raster":
-            view = CameraViews(intrinsics, world_to_camera, height, width)
             face_buffer, _ = rasterize_first_hit(vertices, faces, view)
             first = face_buffer[mask]
         else:
             origins, directions = image_rays(
-                torch.as_tensor(intrinsics, dtype=torch.float64),
-                torch.as_tensor(world_to_camera, dtype=torch.float64),
-                height,
-                width,
+                torch.as_tensor(view.intrinsics, dtype=torch.float64),
+                torch.as_tensor(view.scene_to_camera, dtype=torch.float64),
+                view.height,
+                view.width,
             )
             first = mesh.ray.intersects_first(origins.numpy()[mask], directions.numpy()[mask])
         first = np.asarray(first, dtype=np.int64)
@@ -193,20 +202,14 @@ def faces_hit_in_masks(
 
 
 def faces_seen_in_masks(
-    vertices: torch.Tensor | ArrayLike,
-    faces: torch.Tensor | ArrayLike,
-    masks: Sequence[np.ndarray],
-    cameras: Sequence[tuple[np.ndarray, np.ndarray]],
+    vertices: torch.Tensor | ArrayLike, faces: torch.Tensor | ArrayLike, views: MaskedViews
 ) -> np.ndarray:
     """Faces seen (centroid unoccluded, :func:`sparsecraft.eval.chamfer.visible_faces`) inside the
-    mask of at least one view. vertices: (V, 3); faces: (F, 3); masks: N bool (H_i, W_i); cameras: N
-    (K, world_to_camera). Returns (F,) bool."""
+    mask of at least one of ``views``. vertices: (V, 3); faces: (F, 3). Returns (F,) bool."""
     vertices, faces = _mesh_arrays(vertices, faces)
     seen = np.zeros(len(faces), dtype=bool)
-    for mask, (intrinsics, world_to_camera) in zip(masks, cameras):
-        height, width = mask.shape
-        views = CameraViews(intrinsics, world_to_camera[None], height, width)
-        seen |= visible_faces(vertices, faces, views, masks=[mask])
+    for mask, view in views.each():
+        seen |= visible_faces(vertices, faces, view, masks=[mask])
     return seen
 
 
@@ -331,16 +334,15 @@ def clean_dtu_mesh(
     scale_mat = np.asarray(scale_mat, dtype=np.float64)
     if scale_mat.shape != (4, 4):
         raise EvaluationError(f"clean_dtu_mesh: scale_mat must be (4, 4), got {scale_mat.shape}")
-    dilated = dilate_masks(masks, dilation)
-    cameras = _cameras_from_projections(projections)
+    views = MaskedViews(dilate_masks(masks, dilation), _cameras_from_projections(projections))
 
-    vertex_kept = vertex_mask_counts(vertices, dilated, cameras) >= min_views
+    vertex_kept = vertex_mask_counts(vertices, views) >= min_views
     after_vertex_cull = np.nonzero(vertex_kept[faces].all(axis=1))[0]
     # The visibility cull sees only the surviving faces, as in the official two-step script.
     if face_test == "faces":
-        hit = faces_seen_in_masks(vertices, faces[after_vertex_cull], dilated, cameras)
+        hit = faces_seen_in_masks(vertices, faces[after_vertex_cull], views)
     elif face_test == "pixels":
-        hit = faces_hit_in_masks(vertices, faces[after_vertex_cull], dilated, cameras, backend)
+        hit = faces_hit_in_masks(vertices, faces[after_vertex_cull], views, backend)
     else:
         raise EvaluationError(f"clean_dtu_mesh: face_test must be 'faces' or 'pixels', got {face_test!r}")
     raw_face_index = after_vertex_cull[hit]
