@@ -15,6 +15,9 @@ import torch.nn.functional as F
 
 from sparsecraft.errors import ConfigError
 
+# The sharpness s of the logistic CDF: a learnable scalar tensor, or a plain number in tests and tools.
+Sharpness = torch.Tensor | float
+
 
 def cos_anneal_ratio(step: int, anneal_end_steps: int) -> float:
     """r = min(1, step / end); an end of 0 (or less) means no annealing, r = 1."""
@@ -34,11 +37,7 @@ def annealed_cos(cos: torch.Tensor, cos_anneal_ratio: float) -> torch.Tensor:
 
 
 def neus_alpha(
-    sdf: torch.Tensor,
-    cos: torch.Tensor,
-    deltas: torch.Tensor,
-    inv_s: torch.Tensor | float,
-    cos_anneal_ratio: float,
+    sdf: torch.Tensor, cos: torch.Tensor, deltas: torch.Tensor, inv_s: Sharpness, cos_anneal_ratio: float
 ) -> torch.Tensor:
     """NeuS discrete opacity (S,) in [0, 1].
 
@@ -54,11 +53,7 @@ def neus_alpha(
 
 
 def hfneus_alpha(
-    sdf: torch.Tensor,
-    cos: torch.Tensor,
-    deltas: torch.Tensor,
-    inv_s: torch.Tensor | float,
-    cos_anneal_ratio: float,
+    sdf: torch.Tensor, cos: torch.Tensor, deltas: torch.Tensor, inv_s: Sharpness, cos_anneal_ratio: float
 ) -> torch.Tensor:
     """HF-NeuS opacity (S,) in [0, 1): alpha = 1 - exp(-s (1 - sigmoid(s sdf)) (-iter_cos) delta).
 
@@ -75,7 +70,7 @@ def density_alpha(density: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
     return 1.0 - torch.exp(-density * deltas)
 
 
-OpacityModel = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | float, float], torch.Tensor]
+OpacityModel = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, Sharpness, float], torch.Tensor]
 
 OPACITY_MODELS: dict[str, OpacityModel] = {"neus": neus_alpha, "hfneus": hfneus_alpha}
 
@@ -85,7 +80,7 @@ def opacity_alpha(
     sdf: torch.Tensor,
     cos: torch.Tensor,
     deltas: torch.Tensor,
-    inv_s: torch.Tensor | float,
+    inv_s: Sharpness,
     cos_anneal_ratio: float,
 ) -> torch.Tensor:
     """Alpha (S,) of the opacity model named by the config key ``model.opacity``."""
