@@ -1,12 +1,14 @@
 """What the ``python -m sparsecraft.<command>`` entry points share: the ``key=value`` commands' help and
-logging set-up, and the one error line every command prints before it exits with status 2."""
+logging set-up, the one error line every command prints before it exits with status 2, and the run of a
+command's work that ends in either that line or a summary line."""
 
 from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Callable
 
-from sparsecraft.errors import error_line
+from sparsecraft.errors import SparseCraftError, error_line
 
 ERROR_STATUS = 2
 
@@ -27,3 +29,14 @@ def command_error(command: str, error: object) -> int:
     status, 2."""
     print(error_line(error, command), file=sys.stderr)
     return ERROR_STATUS
+
+
+def run_command(command: str, work: Callable[[], str]) -> int:
+    """Run ``work`` and print the summary line it returns on stdout (exit status 0); when it raises a
+    :class:`~sparsecraft.errors.SparseCraftError`, print ``command``'s error line instead (status 2)."""
+    try:
+        summary = work()
+    except SparseCraftError as error:
+        return command_error(command, error)
+    print(summary)
+    return 0

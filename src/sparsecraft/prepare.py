@@ -14,8 +14,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sparsecraft.cli import command_error, key_value_arguments
-from sparsecraft.errors import ConfigError, SceneError, SparseCraftError
+from sparsecraft.cli import key_value_arguments, run_command
+from sparsecraft.errors import ConfigError, SceneError
 
 log = logging.getLogger("sparsecraft.prepare")
 
@@ -94,30 +94,31 @@ def main(argv: list[str] | None = None) -> int:
     argv = key_value_arguments(argv, __doc__)
     if argv is None:
         return 0
+    return run_command("sparsecraft.prepare", lambda: prepare_scene(argv))
+
+
+def prepare_scene(argv: list[str]) -> str:
+    """Run structure from motion as the ``key=value`` tokens ``argv`` say; returns the summary line."""
     known = {"images", "out", "single_camera", "camera_model", "num_threads"}
-    try:
-        options = {}
-        for token in argv:
-            key, sep, value = token.partition("=")
-            if not sep or key not in known:
-                raise ConfigError(f"argument {token!r}: expected key=value with key in {sorted(known)}")
-            options[key] = value
-        for key in ("images", "out"):
-            if key not in options:
-                raise ConfigError(f"missing {key}=DIR (python -m sparsecraft.prepare images=DIR out=DIR)")
-        threads = options.get("num_threads", "-1")
-        if not threads.lstrip("-").isdigit():
-            raise ConfigError(f"num_threads={threads!r}: expected an integer")
-        model_dir = run_sfm(
-            options["images"], options["out"],
-            single_camera=options.get("single_camera", "true").lower() in ("1", "true", "yes"),
-            camera_model=options.get("camera_model", "SIMPLE_RADIAL"),
-            num_threads=int(threads),
-        )  # fmt: skip
-    except SparseCraftError as error:
-        return command_error("sparsecraft.prepare", error)
-    print(f"COLMAP model written to {model_dir}; images in {Path(options['out']) / 'images'}")
-    return 0
+    options: dict[str, str] = {}
+    for token in argv:
+        key, sep, value = token.partition("=")
+        if not sep or key not in known:
+            raise ConfigError(f"argument {token!r}: expected key=value with key in {sorted(known)}")
+        options[key] = value
+    for key in ("images", "out"):
+        if key not in options:
+            raise ConfigError(f"missing {key}=DIR (python -m sparsecraft.prepare images=DIR out=DIR)")
+    threads = options.get("num_threads", "-1")
+    if not threads.lstrip("-").isdigit():
+        raise ConfigError(f"num_threads={threads!r}: expected an integer")
+    model_dir = run_sfm(
+        options["images"], options["out"],
+        single_camera=options.get("single_camera", "true").lower() in ("1", "true", "yes"),
+        camera_model=options.get("camera_model", "SIMPLE_RADIAL"),
+        num_threads=int(threads),
+    )  # fmt: skip
+    return f"COLMAP model written to {model_dir}; images in {Path(options['out']) / 'images'}"
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from sparsecraft.cli import command_error
+from sparsecraft.cli import run_command
 from sparsecraft.errors import CheckpointError, SparseCraftError
 
 if TYPE_CHECKING:
@@ -59,9 +59,6 @@ def load_model(run_dir: Path, checkpoint: Path, device: str = "cpu") -> tuple[Sp
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sparsecraft.callbacks.mesh_export import export_model_mesh
-    from sparsecraft.export.mesh import write_mesh_atomic
-
     parser = argparse.ArgumentParser(prog="python -m sparsecraft.export", description=__doc__.splitlines()[0])
     parser.add_argument("target", help="run directory or checkpoint file")
     parser.add_argument("--resolution", type=int, default=512)
@@ -69,23 +66,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="output PLY (world frame)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args(argv)
-    try:
-        run_dir, checkpoint = locate(args.target)
-        model, step = load_model(run_dir, checkpoint, args.device)
-        mesh = export_model_mesh(model, args.resolution, args.coarse_resolution, args.device)
-        if mesh.is_empty:
-            raise SparseCraftError(f"{checkpoint}: the SDF has no zero crossing; nothing to export")
-        scene_file = run_dir / "scene.json"
-        if not scene_file.is_file():
-            raise CheckpointError(f"{scene_file}: missing, so the world frame of this run is unknown")
-        scene_to_world = np.asarray(json.loads(scene_file.read_text())["scene_to_world"])
-        out = Path(args.out or run_dir / "mesh" / f"mesh_world_step{step}_res{args.resolution}.ply")
-        write_mesh_atomic(mesh.transformed(scene_to_world), out)
-        write_mesh_atomic(mesh, out.with_name(f"{out.stem}_scene.ply"))
-    except SparseCraftError as error:
-        return command_error("sparsecraft.export", error)
-    print(f"{out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (step {step})")
-    return 0
+    return run_command("sparsecraft.export", lambda: export_meshes(args))
+
+
+def export_meshes(args: argparse.Namespace) -> str:
+    """Write the mesh of ``args.target`` in the world and the scene frame; returns the summary line."""
+    from sparsecraft.callbacks.mesh_export import export_model_mesh
+    from sparsecraft.export.mesh import write_mesh_atomic
+
+    run_dir, checkpoint = locate(args.target)
+    model, step = load_model(run_dir, checkpoint, args.device)
+    mesh = export_model_mesh(model, args.resolution, args.coarse_resolution, args.device)
+    if mesh.is_empty:
+        raise SparseCraftError(f"{checkpoint}: the SDF has no zero crossing; nothing to export")
+    scene_file = run_dir / "scene.json"
+    if not scene_file.is_file():
+        raise CheckpointError(f"{scene_file}: missing, so the world frame of this run is unknown")
+    scene_to_world = np.asarray(json.loads(scene_file.read_text())["scene_to_world"])
+    out = Path(args.out or run_dir / "mesh" / f"mesh_world_step{step}_res{args.resolution}.ply")
+    write_mesh_atomic(mesh.transformed(scene_to_world), out)
+    write_mesh_atomic(mesh, out.with_name(f"{out.stem}_scene.ply"))
+    return f"{out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (step {step})"
 
 
 if __name__ == "__main__":
