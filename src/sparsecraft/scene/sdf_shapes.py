@@ -48,6 +48,15 @@ def to_local(points: torch.Tensor, centre: Vec3, rotation: Mat3) -> torch.Tensor
     return (points - _tensor(centre, points)) @ _tensor(rotation, points)
 
 
+def rounded_box_distance(excess: torch.Tensor, rounding: float) -> torch.Tensor:
+    """Signed distance (P,) to a box with edges rounded by ``rounding``, from how far each point lies
+    beyond the inner box (the box shrunk by ``rounding``) along each of its D axes, ``excess`` (P, D):
+    the distance to the inner box (outside) or minus the depth in it (inside), less ``rounding``."""
+    outside = excess.clamp(min=0.0).norm(dim=-1)
+    inside = excess.max(dim=-1).values.clamp(max=0.0)
+    return outside + inside - rounding
+
+
 class Shape:
     """Base class: a solid with an analytic signed distance."""
 
@@ -66,33 +75,42 @@ class Sphere(Shape):
 
 
 @dataclass(frozen=True)
-class RoundedBox(Shape):
-    """Box with half extents ``half_size`` whose edges are rounded with ``rounding`` (outer size kept)."""
+class PosedShape(Shape):
+    """A solid whose distance is written in its own frame: origin ``centre``, axes the columns of
+    ``rotation`` (see :func:`to_local`). ``rotation`` is keyword-only so that it can stay last in every
+    subclass's constructor, after the subclass's own sizes."""
 
     centre: Vec3
-    half_size: Vec3
-    rounding: float
-    rotation: Mat3 = IDENTITY
+    rotation: Mat3 = field(default=IDENTITY, kw_only=True)
+
+    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
+        """local: (P, 3) points in the shape's frame -> signed distances (P,)."""
+        raise NotImplementedError
 
     def sdf(self, points: torch.Tensor) -> torch.Tensor:
-        local = to_local(points, self.centre, self.rotation)
-        q = local.abs() - (_tensor(self.half_size, points) - self.rounding)
-        outside = q.clamp(min=0.0).norm(dim=-1)
-        inside = q.max(dim=-1).values.clamp(max=0.0)
-        return outside + inside - self.rounding
+        return self.local_sdf(to_local(points, self.centre, self.rotation))
 
 
 @dataclass(frozen=True)
-class Torus(Shape):
+class RoundedBox(PosedShape):
+    """Box with half extents ``half_size`` whose edges are rounded with ``rounding`` (outer size kept)."""
+
+    half_size: Vec3
+    rounding: float
+
+    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
+        inner_box = _tensor(self.half_size, local) - self.rounding
+        return rounded_box_distance(local.abs() - inner_box, self.rounding)
+
+
+@dataclass(frozen=True)
+class Torus(PosedShape):
     """Torus around the local z axis: tube of radius ``minor`` around a circle of radius ``major``."""
 
-    centre: Vec3
     major: float
     minor: float
-    rotation: Mat3 = IDENTITY
 
-    def sdf(self, points: torch.Tensor) -> torch.Tensor:
-        local = to_local(points, self.centre, self.rotation)
+    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
         ring = local[:, :2].norm(dim=-1) - self.major
         return torch.stack([ring, local[:, 2]], dim=-1).norm(dim=-1) - self.minor
 
@@ -114,22 +132,17 @@ class Capsule(Shape):
 
 
 @dataclass(frozen=True)
-class RoundedCylinder(Shape):
+class RoundedCylinder(PosedShape):
     """Cylinder around the local z axis (radius, half height) with edges rounded by ``rounding``."""
 
-    centre: Vec3
     radius: float
     half_height: float
     rounding: float
-    rotation: Mat3 = IDENTITY
 
-    def sdf(self, points: torch.Tensor) -> torch.Tensor:
-        local = to_local(points, self.centre, self.rotation)
+    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
         radial = local[:, :2].norm(dim=-1) - (self.radius - self.rounding)
         axial = local[:, 2].abs() - (self.half_height - self.rounding)
-        d = torch.stack([radial, axial], dim=-1)
-        inside = d.max(dim=-1).values.clamp(max=0.0)
-        return inside + d.clamp(min=0.0).norm(dim=-1) - self.rounding
+        return rounded_box_distance(torch.stack([radial, axial], dim=-1), self.rounding)
 
 
 @dataclass(frozen=True)
