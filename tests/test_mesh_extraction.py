@@ -1,5 +1,5 @@
-"""Mesh extraction: the coarse lattice only culls blocks far from the surface, so the fine mesh is the
-one the full lattice gives, small parts included, for a fraction of the SDF evaluations."""
+"""Mesh extraction: the coarse lattice only culls blocks and samples far from the surface, so the fine
+mesh is the one the full lattice gives, small parts included, for a fraction of the SDF evaluations."""
 
 from __future__ import annotations
 
@@ -38,7 +38,10 @@ def test_culled_fine_pass_equals_the_full_lattice_and_keeps_small_parts():
     np.testing.assert_array_equal(np.sort(culled.vertices, axis=0), np.sort(reference.vertices, axis=0))
     near_small = np.linalg.norm(culled.vertices - SMALL_CENTRE.numpy(), axis=1) < 2 * SMALL_RADIUS
     assert near_small.sum() > 20, "the small sphere must survive the coarse cull"
-    assert culled_sdf.points < 0.5 * full_sdf.points
+    # Only the samples within 2 (coarse + fine cell diagonals) = 0.19 of the surface are evaluated, plus
+    # the rest of their coarse cells: a shell of about 0.26 either side of the big sphere's, 18% of the
+    # lattice by volume (blocks alone, with their corners far from it, evaluated 34%).
+    assert culled_sdf.points < 0.25 * full_sdf.points
 
 
 def test_extract_mesh_two_passes_find_both_parts():

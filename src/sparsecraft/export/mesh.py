@@ -65,7 +65,29 @@ def _grid_axes(lower: np.ndarray, upper: np.ndarray, resolution: int) -> list[np
     return [np.linspace(lower[i], upper[i], resolution) for i in range(3)]
 
 
+def _lattice_points(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> torch.Tensor:
+    """(X, Y, Z, 3) float32 lattice of the axes' coordinates."""
+    axes = [torch.as_tensor(values, dtype=torch.float32) for values in (xs, ys, zs)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+
+
 @torch.no_grad()
+def _evaluate_points(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    points: torch.Tensor,
+    device: torch.device | str,
+    chunk: int,
+) -> np.ndarray:
+    """sdf_fn over points (P, 3) in chunks -> (P,) float32; NonFiniteError when any value is not finite."""
+    values = torch.cat([sdf_fn(part.to(device)).float().cpu() for part in points.split(chunk)])
+    bad = int((~torch.isfinite(values)).sum())
+    if bad:
+        raise NonFiniteError(
+            f"mesh extraction: the SDF is non-finite at {bad} lattice points (the network diverged)"
+        )
+    return values.numpy()
+
+
 def _evaluate_block(
     sdf_fn: Callable[[torch.Tensor], torch.Tensor],
     xs: np.ndarray,
@@ -73,23 +95,17 @@ def _evaluate_block(
     zs: np.ndarray,
     device: torch.device | str,
     chunk: int,
+    shell: SurfaceShell | None = None,
 ) -> np.ndarray:
-    grid = torch.stack(
-        torch.meshgrid(
-            torch.as_tensor(xs, dtype=torch.float32),
-            torch.as_tensor(ys, dtype=torch.float32),
-            torch.as_tensor(zs, dtype=torch.float32),
-            indexing="ij",
-        ),
-        dim=-1,
-    ).reshape(-1, 3)
-    values = torch.cat([sdf_fn(part.to(device)).float().cpu() for part in grid.split(chunk)])
-    bad = int((~torch.isfinite(values)).sum())
-    if bad:
-        raise NonFiniteError(
-            f"mesh extraction: the SDF is non-finite at {bad} lattice points (the network diverged)"
-        )
-    return values.reshape(len(xs), len(ys), len(zs)).numpy()
+    """sdf_fn on the lattice of the axes -> (X, Y, Z) float32; with a ``shell``, only at the samples it
+    puts near the surface, its stand-in values elsewhere."""
+    lattice = _lattice_points(xs, ys, zs)
+    if shell is None:
+        return _evaluate_points(sdf_fn, lattice.reshape(-1, 3), device, chunk).reshape(lattice.shape[:3])
+    values, near = shell.stand_in(xs, ys, zs)
+    if near.any():
+        values[near] = _evaluate_points(sdf_fn, lattice[torch.from_numpy(near)], device, chunk)
+    return values
 
 
 @dataclass
@@ -99,6 +115,15 @@ class SdfLattice:
     values: np.ndarray
     lower: np.ndarray
     spacing: np.ndarray
+
+    def cell_min_abs(self) -> np.ndarray:
+        """(Nx-1, Ny-1, Nz-1): the smallest |SDF| among each lattice cell's 8 corners."""
+        magnitude = np.abs(self.values)
+        nx, ny, nz = (count - 1 for count in magnitude.shape)
+        corners = [
+            magnitude[a : a + nx, b : b + ny, c : c + nz] for a in (0, 1) for b in (0, 1) for c in (0, 1)
+        ]
+        return np.minimum.reduce(corners)
 
     def may_hold_surface(self, box_lower: np.ndarray, box_upper: np.ndarray, margin: float) -> bool:
         """False when every lattice sample around the box is farther than ``margin`` from the zero set
@@ -110,6 +135,36 @@ class SdfLattice:
         last = np.clip(last, 0, np.array(self.values.shape) - 1)
         around = self.values[first[0] : last[0] + 1, first[1] : last[1] + 1, first[2] : last[2] + 1]
         return bool(np.abs(around).min() <= margin)
+
+
+class SurfaceShell:
+    """The points of a fine lattice that a coarse one puts near the surface, and a stand-in for the rest.
+
+    Every corner of a fine cube that the surface crosses lies within a fine cell diagonal of it. A point
+    in a coarse cell whose 8 corners all have |SDF| above the coarse diagonal plus that lies farther from
+    the surface (for an SDF of slope <= 1; the margin is doubled, as for whole blocks, since the eikonal
+    loss keeps the slope near 1, not below it). Such a point gets its cell's sign and that lower bound
+    instead of an evaluation: no fine cube with one of them as a corner holds surface, so marching cubes
+    makes the same triangles from the values of the points that were evaluated.
+    """
+
+    def __init__(self, coarse: SdfLattice, fine_diagonal: float) -> None:
+        self.coarse = coarse
+        self.cell_min = coarse.cell_min_abs()
+        # The corners of a far cell share one sign (a sign change would put the surface between them).
+        self.cell_sign = np.sign(coarse.values[:-1, :-1, :-1]).astype(np.float32)
+        self.margin = 2.0 * (float(np.linalg.norm(coarse.spacing)) + fine_diagonal)
+
+    def _cells(self, coordinates: np.ndarray, axis: int) -> np.ndarray:
+        index = np.floor((coordinates - self.coarse.lower[axis]) / self.coarse.spacing[axis]).astype(int)
+        return np.clip(index, 0, self.cell_min.shape[axis] - 1)
+
+    def stand_in(self, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For the lattice of the axes: the stand-in values (X, Y, Z) float32 and which samples are near
+        the surface (X, Y, Z) bool, those to evaluate instead."""
+        cells = np.ix_(self._cells(xs, 0), self._cells(ys, 1), self._cells(zs, 2))
+        bound = self.cell_min[cells]
+        return (self.cell_sign[cells] * bound).astype(np.float32), bound <= self.margin
 
 
 def marching_cubes_blocks(
@@ -129,7 +184,8 @@ def marching_cubes_blocks(
     The lattice is processed in blocks of ``block_size``^3 samples that overlap by one sample, so that
     neighbouring blocks produce the same boundary vertices, which are merged afterwards. Blocks without a
     sign change are skipped; with a ``coarse`` lattice, blocks it shows to be far from the surface
-    (2 coarse cell diagonals) are not even evaluated. sdf_fn maps (P, 3) to (P,). Returns the Mesh, with
+    (2 coarse cell diagonals) are not even evaluated, and in the others only the samples it puts near
+    the surface are (``SurfaceShell``). sdf_fn maps (P, 3) to (P,). Returns the Mesh, with
     outward faces, and with ``keep_values`` the whole lattice of SDF values (else None). ``on_block``
     is called with (blocks evaluated, blocks to evaluate) after each block.
     """
@@ -152,9 +208,10 @@ def marching_cubes_blocks(
                 if coarse is not None and not coarse.may_hold_surface(box_lower, box_upper, margin):
                     continue
                 blocks.append(((i, j, k), (xs, ys, zs), box_lower))
+    shell = None if coarse is None else SurfaceShell(coarse, float(np.linalg.norm(spacing)))
     vertices, faces, offset = [], [], 0
     for done, ((i, j, k), (xs, ys, zs), box_lower) in enumerate(blocks, start=1):
-        values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk)
+        values = _evaluate_block(sdf_fn, xs, ys, zs, device, chunk, shell)
         if values_all is not None:
             values_all[i : i + len(xs), j : j + len(ys), k : k + len(zs)] = values
         if on_block is not None:
