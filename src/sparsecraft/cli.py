@@ -40,3 +40,14 @@ def run_command(command: str, work: Callable[[], str]) -> int:
         return command_error(command, error)
     print(summary)
     return 0
+
+
+def run_key_value_command(
+    command: str, doc: str, work: Callable[[list[str]], str], argv: list[str] | None = None
+) -> int:
+    """A ``key=value`` command: ``doc`` on ``-h`` / ``--help`` (status 0), else :func:`run_command` of
+    ``work`` on the tokens (``sys.argv[1:]`` when ``argv`` is None)."""
+    tokens = key_value_arguments(argv, doc)
+    if tokens is None:
+        return 0
+    return run_command(command, lambda: work(tokens))

@@ -14,7 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sparsecraft.cli import key_value_arguments, run_command
+from sparsecraft.cli import run_key_value_command
 from sparsecraft.errors import ConfigError, SceneError
 
 log = logging.getLogger("sparsecraft.prepare")
@@ -91,10 +91,7 @@ def run_sfm(
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m sparsecraft.prepare images=DIR out=DIR [single_camera=true] [camera_model=...]``."""
-    argv = key_value_arguments(argv, __doc__)
-    if argv is None:
-        return 0
-    return run_command("sparsecraft.prepare", lambda: prepare_scene(argv))
+    return run_key_value_command("sparsecraft.prepare", __doc__, prepare_scene, argv)
 
 
 def prepare_scene(argv: list[str]) -> str:

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING
 
 import yaml
 
-from sparsecraft.cli import command_error, key_value_arguments
-from sparsecraft.errors import ConfigError, SparseCraftError
+from sparsecraft.cli import run_key_value_command
+from sparsecraft.errors import ConfigError
 
 if TYPE_CHECKING:
     from sparsecraft.scene.scene import Scene
@@ -100,37 +100,36 @@ def load_scene(options: dict) -> tuple[Scene, list[int]]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command; returns the exit status (0, or 2 with a one-line error on stderr)."""
-    argv = key_value_arguments(argv, __doc__)
-    if argv is None:
-        return 0
-    try:
-        from sparsecraft.mvs.cues import extract_cues, make_config
+    return run_key_value_command("sparsecraft.mvs", __doc__, extract_and_write, argv)
 
-        options, overrides = parse_arguments(argv)
-        if options.get("cache_dir"):
-            overrides.setdefault("cache_dir", str(options["cache_dir"]))
-        cfg = make_config(str(options.get("mvs", "patchmatch")), **overrides)
-        scene, views = load_scene(options)
-        cues = extract_cues(scene, views, cfg)
-        out = Path(str(options.get("out", "outputs/mvs")))
-        stem = f"{cfg.backend}_{len(views)}v"
-        ply_path = cues.save_ply(out / f"{stem}.ply", scene)
-        summary = {
-            "scene": scene.name,
-            "view_ids": cues.view_ids,
-            "backend": cfg.backend,
-            "num_points": len(cues),
-            "from_cache": cues.from_cache,
-            "ply": str(ply_path),
-            "frame": "world",
-            "info": cues.info,
-        }
-        _write_json(out / f"{stem}.json", summary)
-    except SparseCraftError as error:
-        return command_error("sparsecraft.mvs", error)
+
+def extract_and_write(argv: list[str]) -> str:
+    """Extract the cues the ``key=value`` tokens ``argv`` ask for and write their PLY and JSON summary;
+    returns the summary line."""
+    from sparsecraft.mvs.cues import extract_cues, make_config
+
+    options, overrides = parse_arguments(argv)
+    if options.get("cache_dir"):
+        overrides.setdefault("cache_dir", str(options["cache_dir"]))
+    cfg = make_config(str(options.get("mvs", "patchmatch")), **overrides)
+    scene, views = load_scene(options)
+    cues = extract_cues(scene, views, cfg)
+    out = Path(str(options.get("out", "outputs/mvs")))
+    stem = f"{cfg.backend}_{len(views)}v"
+    ply_path = cues.save_ply(out / f"{stem}.ply", scene)
+    summary = {
+        "scene": scene.name,
+        "view_ids": cues.view_ids,
+        "backend": cfg.backend,
+        "num_points": len(cues),
+        "from_cache": cues.from_cache,
+        "ply": str(ply_path),
+        "frame": "world",
+        "info": cues.info,
+    }
+    _write_json(out / f"{stem}.json", summary)
     source = "from the cache" if cues.from_cache else f"in {cues.info.get('seconds', 0.0):.1f} s"
-    print(f"{scene.name}: {len(cues)} {cfg.backend} points from views {cues.view_ids} {source} -> {ply_path}")
-    return 0
+    return f"{scene.name}: {len(cues)} {cfg.backend} points from views {cues.view_ids} {source} -> {ply_path}"
 
 
 def _write_json(path: Path, payload: dict) -> None:
