@@ -50,13 +50,13 @@ def test_pool_sigma_follows_the_progressive_eps():
     pool = TaylorPairPool(points, normals, colours)
     datamodule = SimpleNamespace(taylor_pool=pool, regenerate_taylor_pool=pool.regenerate)
     model = SimpleNamespace(set_progress=lambda *args: None)
-    module = SimpleNamespace(model=model, log=lambda *args, **kwargs: None)
+    module = SimpleNamespace(model=model, log=lambda *args, **kwargs: None, logs_this_step=True)
     schedule = ProgressiveSchedule(
         ProgressiveLevels(n_levels=32, update_steps=100), base_resolution=4, finest_resolution=2048
     )
     seen, queries = {}, {}
     for step in range(0, 3101, 100):
-        trainer = SimpleNamespace(global_step=step, datamodule=datamodule, log_every_n_steps=10)
+        trainer = SimpleNamespace(global_step=step, datamodule=datamodule)
         schedule.on_train_batch_start(trainer, module, None, 0)
         seen[step] = pool.sigma
         queries[step] = pool.sample(len(pool), generator=torch.Generator().manual_seed(0)).query
@@ -71,9 +71,7 @@ def test_pool_sigma_follows_the_progressive_eps():
     resumed = ProgressiveSchedule(
         ProgressiveLevels(n_levels=32, update_steps=100), base_resolution=4, finest_resolution=2048
     )
-    resumed.on_train_batch_start(
-        SimpleNamespace(global_step=1234, datamodule=datamodule, log_every_n_steps=10), module, None, 0
-    )
+    resumed.on_train_batch_start(SimpleNamespace(global_step=1234, datamodule=datamodule), module, None, 0)
     assert pool.sigma == seen[1000]
     rebuilt = pool.sample(len(pool), generator=torch.Generator().manual_seed(0)).query
     assert torch.equal(rebuilt, queries[1000]) and not torch.equal(rebuilt, queries[500])

@@ -48,12 +48,12 @@ class ProgressiveSchedule(L.Callback):
             return progressive_fd_eps(self.sdf_levels(step), self.base_resolution, self.scale, self.radius)
         return float(self.fd_eps)
 
-    def apply(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+    def apply(self, trainer: L.Trainer, pl_module: SparseCraftSystem) -> None:
         step = trainer.global_step
         eps = self.eps_at(step)
         background = None if self.background_levels is None else self.background_levels(step)
         pl_module.model.set_progress(self.sdf_levels(step), background, eps)
-        if step % trainer.log_every_n_steps == 0:  # a self.log call costs more than the step's other Python
+        if pl_module.logs_this_step:
             pl_module.log("train/active_levels", float(self.sdf_levels(step)), on_step=True)
             pl_module.log("train/fd_eps", eps, on_step=True)
         datamodule = getattr(trainer, "datamodule", None)

@@ -99,12 +99,13 @@ def _evaluate_block(
 ) -> np.ndarray:
     """sdf_fn on the lattice of the axes -> (X, Y, Z) float32; with a ``shell``, only at the samples it
     puts near the surface, its stand-in values elsewhere."""
-    lattice = _lattice_points(xs, ys, zs)
     if shell is None:
-        return _evaluate_points(sdf_fn, lattice.reshape(-1, 3), device, chunk).reshape(lattice.shape[:3])
+        points = _lattice_points(xs, ys, zs).reshape(-1, 3)
+        return _evaluate_points(sdf_fn, points, device, chunk).reshape(len(xs), len(ys), len(zs))
     values, near = shell.stand_in(xs, ys, zs)
     if near.any():
-        values[near] = _evaluate_points(sdf_fn, lattice[torch.from_numpy(near)], device, chunk)
+        points = _lattice_points(xs, ys, zs)[torch.from_numpy(near)]
+        values[near] = _evaluate_points(sdf_fn, points, device, chunk)
     return values
 
 
