@@ -600,6 +600,44 @@ def test_render_handles_rays_without_samples():
     assert out.num_samples == 0 and torch.allclose(out.rgb, torch.tensor([[0.3, 0.3, 0.3]]))
 
 
+def test_extra_points_share_the_samples_field_call_and_leave_the_render_unchanged():
+    calls = []
+
+    def counting_sdf(points):
+        calls.append(points.shape[0])
+        return sphere_sdf(points)
+
+    origins, directions = camera_rays(9)
+    extra = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.0, 0.2], [0.9, -0.9, 0.9]])
+    kwargs = dict(radius=1.0, step_size=0.02, stratified=True)
+    plain = render_rays(
+        origins, directions, counting_sdf, position_colour, torch.tensor(100.0), **kwargs,
+        generator=torch.Generator().manual_seed(3),
+    )  # fmt: skip
+    with_extra = render_rays(
+        origins, directions, counting_sdf, position_colour, torch.tensor(100.0), **kwargs,
+        generator=torch.Generator().manual_seed(3), extra_points=extra,
+    )  # fmt: skip
+    n = plain.num_samples_foreground
+    assert n > 0 and calls == [n, n + 3] and plain.extra_geometry is None
+    for key in ("rgb", "opacity", "depth", "normal", "sample_sdf", "sample_gradients"):
+        assert torch.equal(getattr(plain, key), getattr(with_extra, key)), key
+    for got, expected in zip(with_extra.extra_geometry, sphere_sdf(extra), strict=True):
+        assert torch.equal(got, expected)
+    # Rays with no sample: the field is called for the extra points alone.
+    calls.clear()
+    missed = render_rays(
+        torch.tensor([[0.0, 3.0, 3.0]]), torch.tensor([[0.0, 1.0, 0.0]]), counting_sdf, constant_colour,
+        torch.tensor(10.0), radius=1.0, step_size=0.01, extra_points=extra,
+    )  # fmt: skip
+    assert calls == [3] and torch.equal(missed.extra_geometry[0], sphere_sdf(extra)[0])
+    with pytest.raises(ValueError, match="extra_points"):
+        render_rays(
+            origins, directions, sphere_sdf, constant_colour, torch.tensor(10.0), radius=1.0,
+            step_size=0.02, termination_threshold=1e-4, extra_points=extra,
+        )  # fmt: skip
+
+
 def test_chunked_rendering_matches_unchunked():
     origins, directions = camera_rays(17)
     step, inv_s = 0.01, torch.tensor(300.0)

@@ -165,10 +165,12 @@ class SparseCraftModel(nn.Module):
         background_color: torch.Tensor,
         stratified: bool = True,
         generator: torch.Generator | None = None,
+        extra_points: torch.Tensor | None = None,
     ) -> RayRender:
-        """Training render of rays (R, 3), (R, 3) with per-sample outputs for the losses."""
+        """Training render of rays (R, 3), (R, 3) with per-sample outputs for the losses; the geometry
+        of ``extra_points`` (E, 3), evaluated with the samples, is ``extra_geometry``."""
         kwargs = self._render_kwargs(cos_anneal_ratio, background_color, stratified, self.step_size)
-        return render_rays(origins, directions, generator=generator, **kwargs)
+        return render_rays(origins, directions, generator=generator, extra_points=extra_points, **kwargs)
 
     def render_camera(
         self,

@@ -27,6 +27,7 @@ from sparsecraft.schedules import (
 if TYPE_CHECKING:
     from lightning.pytorch.utilities.types import STEP_OUTPUT
 
+    from sparsecraft.mvs.pairs import CuePairs
     from sparsecraft.scene.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -208,6 +209,19 @@ class SparseCraftSystem(L.LightningModule):
             background = random_uniform((3,), self.device, torch.float32, generator)
         else:
             background = torch.zeros(3, device=self.device)
+        # The eikonal and Taylor points are drawn first so that their geometry comes from the render's
+        # one call of the SDF field (render_rays' extra_points).
+        eikonal_points = None
+        if weights["eikonal"] > 0 and self.eikonal_uniform_points > 0:
+            unit = random_uniform((self.eikonal_uniform_points, 3), self.device, torch.float32, generator)
+            eikonal_points = (unit * 2 - 1) * self.model.radius
+        cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")
+        pairs = None
+        if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
+            pairs = self.taylor_pool.sample(self.taylor_pairs, device=self.device, generator=generator)
+        extra = [eikonal_points] if eikonal_points is not None else []
+        if pairs is not None:
+            extra += [pairs.query, pairs.point]
         out = self.model.render(
             rays.origins,
             rays.directions,
@@ -215,15 +229,14 @@ class SparseCraftSystem(L.LightningModule):
             background_color=background,
             stratified=True,
             generator=generator,
+            extra_points=torch.cat(extra) if extra else None,
         )
+        n_eikonal = 0 if eikonal_points is None else eikonal_points.shape[0]
         terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out.rgb, rays.rgb)}
         if weights["eikonal"] > 0:
             gradients = [out.sample_gradients]
-            if self.eikonal_uniform_points > 0:
-                radius = self.model.radius
-                unit = random_uniform((self.eikonal_uniform_points, 3), self.device, torch.float32, generator)
-                points = (unit * 2 - 1) * radius
-                gradients.append(self.model.geometry(points)[1])
+            if eikonal_points is not None:
+                gradients.append(out.extra_geometry[1][:n_eikonal])
             terms["eikonal"] = loss_terms.eikonal(torch.cat(gradients))
         if weights["mask"] > 0:
             if rays.mask is None:
@@ -235,9 +248,9 @@ class SparseCraftSystem(L.LightningModule):
         specular = out.sample_colours.get("specular_logit")
         if weights["specular"] > 0 and specular is not None:
             terms["specular"] = loss_terms.specular_regulariser(specular)
-        cue_terms = ("taylor_q", "taylor_p", "mvs_colour", "sdf_zero", "normal")
-        if self.taylor_pool is not None and any(weights[k] > 0 for k in cue_terms):
-            terms.update(self.cue_losses(weights, generator))
+        if pairs is not None:
+            pair_geometry = tuple(value[n_eikonal:] for value in out.extra_geometry)
+            terms.update(self.cue_losses(weights, pairs, pair_geometry))
 
         weighted = {name: weights[name] * value for name, value in terms.items()}
         loss = sum(weighted.values())
@@ -315,13 +328,18 @@ class SparseCraftSystem(L.LightningModule):
             self.log("train/skipped_steps", float(self.skipped_steps), on_step=True)
 
     def cue_losses(
-        self, weights: dict[str, float], generator: torch.Generator | None = None
+        self,
+        weights: dict[str, float],
+        pairs: CuePairs,
+        geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
     ) -> dict[str, torch.Tensor]:
-        """Taylor, MVS-colour and direct-supervision terms on pairs (q, p) drawn from the pool."""
-        pairs = self.taylor_pool.sample(self.taylor_pairs, device=self.device, generator=generator)
+        """Taylor, MVS-colour and direct-supervision terms on pairs (q, p) drawn from the pool.
+
+        geometry: the SDF field's (sdf (2n,), gradient (2n, 3), feature (2n, F)) at cat([q, p]).
+        """
         q, p, normal_p, colour_p = pairs.query, pairs.point, pairs.normal, pairs.colour
         n = q.shape[0]
-        sdf, gradient, feature = self.model.geometry(torch.cat([q, p]))
+        sdf, gradient, feature = geometry
         sdf_q, sdf_p = sdf[:n], sdf[n:]
         grad_q, grad_p = gradient[:n], gradient[n:]
         terms = {}

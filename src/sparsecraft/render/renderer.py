@@ -57,7 +57,8 @@ class RayRender:
     num_samples_foreground, num_samples_background. Per foreground sample (empty after early
     termination or chunking): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf,
     sample_weights, sample_alpha (S,), and sample_colours, the colour function's other outputs by name
-    (e.g. "specular_logit" (S, 1)).
+    (e.g. "specular_logit" (S, 1)). extra_geometry: ``sdf_fn`` of the ``extra_points`` given to
+    ``render_rays`` (sdf (E,), gradient (E, 3), feature (E, F))), else None.
     """
 
     rgb: torch.Tensor
@@ -75,6 +76,7 @@ class RayRender:
     sample_weights: torch.Tensor
     sample_alpha: torch.Tensor
     sample_colours: dict[str, torch.Tensor] = field(default_factory=dict)
+    extra_geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     @property
     def num_samples(self) -> int:
@@ -105,6 +107,7 @@ def render_rays(
     termination_threshold: float | None = None,
     wave_steps: int = 64,
     max_shaded_samples: int | None = None,
+    extra_points: torch.Tensor | None = None,
 ) -> RayRender:
     """Render R rays through the SDF foreground in [-radius, radius]^3 and an optional background.
 
@@ -119,7 +122,14 @@ def render_rays(
     counts the samples evaluated. 0 terminates no ray early (the full render, shaded in waves).
     ``max_shaded_samples`` (with a threshold): the most samples one call of the fields gets, which
     bounds the evaluation's memory whatever the rays' sample counts.
+
+    ``extra_points`` (E, 3) (training): points whose geometry the losses need besides the samples'
+    (eikonal, Taylor). They go through ``sdf_fn`` in the samples' call, because every call pays a
+    zeroed hash-table gradient and its accumulation in the backward pass: one call instead of three
+    measured ~4 ms less per demo step of ~55 ms. Their outputs are ``RayRender.extra_geometry``.
     """
+    if extra_points is not None and termination_threshold is not None:
+        raise ValueError("extra_points are for training renders; early termination is for evaluation")
     n_rays = origins.shape[0]
     device, dtype = origins.device, origins.dtype
     # get_opacity_model fails on a bad name before any work.
@@ -140,6 +150,7 @@ def render_rays(
     n_fg = len(samples)
     ray_indices = samples.ray_indices
     sample_colours: dict[str, torch.Tensor] = {}
+    extra_geometry = None
     if n_fg > 0 and termination_threshold is not None:
         shaded = shade_in_waves(
             samples, bundle, shader, termination_threshold, wave_steps, max_shaded_samples
@@ -148,7 +159,8 @@ def render_rays(
         sdf = gradients = alpha = weights = None
         ray_indices = samples.ray_indices.new_zeros(0)
     elif n_fg > 0:
-        shaded = shade_samples(samples, bundle, shader)
+        shaded = shade_samples(samples, bundle, shader, extra_points=extra_points)
+        extra_geometry = shaded.extra_geometry
         sdf, gradients, alpha, weights = shaded.sdf, shaded.gradients, shaded.alpha, shaded.weights
         rgb_foreground, opacity, depth = shaded.rgb, shaded.opacity, shaded.depth
         normal = F.normalize(shaded.normal_sum, dim=-1, eps=1e-12)
@@ -160,6 +172,8 @@ def render_rays(
         opacity = torch.zeros(n_rays, device=device, dtype=dtype)
         depth = torch.zeros(n_rays, device=device, dtype=dtype)
         normal = torch.zeros((n_rays, 3), device=device, dtype=dtype)
+        if extra_points is not None:
+            extra_geometry = sdf_fn(extra_points)
     fill = (
         torch.zeros(3, device=device, dtype=dtype)
         if background_color is None
@@ -198,6 +212,7 @@ def render_rays(
         sample_weights=weights if weights is not None else origins.new_zeros(0),
         sample_alpha=alpha if alpha is not None else origins.new_zeros(0),
         sample_colours=sample_colours,
+        extra_geometry=extra_geometry,
     )
 
 
@@ -216,7 +231,8 @@ class SurfaceShader:
 @dataclass
 class ShadedSamples:
     """Per sample (S,): sdf, gradients (S, 3), alpha, weights, colours (the colour function's dict);
-    per ray: rgb (R, 3), opacity (R,), depth (R,), normal_sum (R, 3) = sum w n (not normalised)."""
+    per ray: rgb (R, 3), opacity (R,), depth (R,), normal_sum (R, 3) = sum w n (not normalised);
+    extra_geometry: ``sdf_fn`` of the extra points (E,) / (E, 3) / (E, F), or None."""
 
     sdf: torch.Tensor
     gradients: torch.Tensor
@@ -227,19 +243,32 @@ class ShadedSamples:
     opacity: torch.Tensor
     depth: torch.Tensor
     normal_sum: torch.Tensor
+    extra_geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
 
 def shade_samples(
-    samples: RaySamples, bundle: RayBundle, shader: SurfaceShader, carried: torch.Tensor | None = None
+    samples: RaySamples,
+    bundle: RayBundle,
+    shader: SurfaceShader,
+    carried: torch.Tensor | None = None,
+    extra_points: torch.Tensor | None = None,
 ) -> ShadedSamples:
     """Fields, opacity and compositing of packed samples (sorted by ray, a ray's samples in order).
 
     carried: (R,) transmittance in front of each ray's first sample here (None: 1), so that a ray can
-    be composited in consecutive parts.
+    be composited in consecutive parts. extra_points: (E, 3) evaluated by ``sdf_fn`` in the same call.
     """
     n_rays, rays = samples.n_rays, samples.ray_indices
     directions = samples.directions(bundle)
-    sdf, gradients, features = shader.sdf_fn(samples.positions(bundle))
+    positions = samples.positions(bundle)
+    extra_geometry = None
+    if extra_points is None:
+        sdf, gradients, features = shader.sdf_fn(positions)
+    else:
+        n_samples = positions.shape[0]
+        sdf_all, gradients_all, features_all = shader.sdf_fn(torch.cat([positions, extra_points]))
+        sdf, gradients, features = sdf_all[:n_samples], gradients_all[:n_samples], features_all[:n_samples]
+        extra_geometry = (sdf_all[n_samples:], gradients_all[n_samples:], features_all[n_samples:])
     sdf = sdf.reshape(-1)
     normals = F.normalize(gradients, dim=-1, eps=1e-12)
     cos = (directions * normals).sum(dim=-1)
@@ -258,6 +287,7 @@ def shade_samples(
         opacity=accumulate_along_rays(weights, None, rays, n_rays)[:, 0],
         depth=composite_depth(weights, samples.midpoints, rays, n_rays),
         normal_sum=accumulate_along_rays(weights, normals, rays, n_rays),
+        extra_geometry=extra_geometry,
     )
 
 
