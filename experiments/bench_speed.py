@@ -1,6 +1,6 @@
 """Speed benchmark (issue 14): every figure next to its baseline, measured in the same run.
 
-    python experiments/bench_speed.py            # everything (about 15 minutes on 2 idle cores)
+    python experiments/bench_speed.py            # everything (about 22 minutes on 2 idle cores)
     python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval
     python experiments/bench_speed.py preset     # the two preset=cpu runs on dtu_scan24 (~27 minutes)
 
@@ -12,7 +12,8 @@ Sections:
   the built-in scene; the official network with all 32 levels active (its steady state);
 - demo: ``python -m sparsecraft.run +experiment=demo`` end to end: the code of the last commit before
   issue 14 (a git worktree, run with this venv), today's code with the torch encoder and unfused
-  AdamW, and today's defaults: wall time and quality (Chamfer, PSNR);
+  AdamW, and today's defaults: wall time and quality (Chamfer, PSNR); two rounds of the three side
+  by side, each speed-up against its own round's baseline;
 - eval: with the demo run's checkpoint: one 400x300 test view (every ray shaded, chunks of 2048, as
   before; and with early termination, chunks of 8192) and mesh export (the old two full passes at
   256^3; the culled passes at 256^3 and 512^3);
@@ -234,12 +235,24 @@ def run_demo(label: str, extra: list[str], tree: Path = ROOT) -> dict:
     return row
 
 
+# The box's speed drifts (up to 1.6x between runs minutes apart): the three demo runs go side by side
+# in each round, and each row's speed-up is against the baseline of its own round.
+DEMO_ROUNDS = 2
+
+
 def bench_demo() -> list[dict]:
-    return [
-        run_demo(f"commit_{BASELINE_COMMIT}", [], baseline_tree()),
-        run_demo("before", DEMO_BEFORE),
-        run_demo("now", []),
-    ]
+    rows = []
+    for round_number in range(1, DEMO_ROUNDS + 1):
+        runs = [
+            run_demo(f"commit_{BASELINE_COMMIT}", [], baseline_tree()),
+            run_demo("before", DEMO_BEFORE),
+            run_demo("now", []),
+        ]
+        for row in runs:
+            row["round"] = round_number
+            row["speed_up_vs_commit"] = round(row["steps_per_s"] / runs[0]["steps_per_s"], 2)
+        rows += runs
+    return rows
 
 
 def test_scene(run_dir: Path):
@@ -449,7 +462,8 @@ def main(argv: list[str]) -> int:
         parts.append(
             table(
                 results["demo"],
-                ["run", "overrides", "wall_s", "fit_s", "steps_per_s", "test_s", "chamfer", "psnr"],
+                ["round", "run", "overrides", "wall_s", "fit_s", "steps_per_s", "speed_up_vs_commit"]
+                + ["test_s", "chamfer", "psnr"],
             )
         )
     if "preset" in results:
