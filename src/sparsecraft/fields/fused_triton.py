@@ -51,9 +51,9 @@ def triton_forward(points: torch.Tensor, table: torch.Tensor, layout: tuple, n_l
     out = torch.zeros(n_points, row, device=points.device, dtype=torch.float32)
     if n_points and n_levels:
         grid = (triton_cdiv(n_points, BLOCK_POINTS), n_levels)
-        kernels.forward_kernel[grid](
-            points, table, out, scales, resolutions, offsets, sizes, n_dense, n_points, row,
-            N_FEATURES=n_features, BLOCK=BLOCK_POINTS,
+        kernels.encode_kernel[grid](
+            points, out, table, scales, resolutions, offsets, sizes, n_dense, n_points, row,
+            N_FEATURES=n_features, BLOCK=BLOCK_POINTS, BACKWARD=False,
         )  # fmt: skip
     return out
 
@@ -70,9 +70,9 @@ def triton_backward(
     grad_table = torch.zeros(n_entries, n_features, device=points.device, dtype=torch.float32)
     if n_points and n_levels:
         grid = (triton_cdiv(n_points, BLOCK_POINTS), n_levels)
-        kernels.backward_kernel[grid](
+        kernels.encode_kernel[grid](
             points, grad_out.float().contiguous(), grad_table, scales, resolutions, offsets, sizes,
-            n_dense, n_points, row, N_FEATURES=n_features, BLOCK=BLOCK_POINTS,
+            n_dense, n_points, row, N_FEATURES=n_features, BLOCK=BLOCK_POINTS, BACKWARD=True,
         )  # fmt: skip
     return grad_table
 

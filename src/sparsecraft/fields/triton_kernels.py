@@ -45,31 +45,28 @@ def corner_slot_weight(cell, fraction, strides, table, CORNER: tl.constexpr):
 
 
 @triton.jit
-def forward_kernel(
-    points, table_data, out, scales, resolutions, offsets, sizes, n_dense, n_points, row,
-    N_FEATURES: tl.constexpr, BLOCK: tl.constexpr,
+def encode_kernel(
+    points, rows, table, scales, resolutions, offsets, sizes, n_dense, n_points, row,
+    N_FEATURES: tl.constexpr, BLOCK: tl.constexpr, BACKWARD: tl.constexpr,
 ):  # fmt: skip
-    offs, mask, level, cell, fraction, strides, table = level_cells(
+    """One program per (block of points, level). Forward: ``rows`` (P, row) gets each point's
+    trilinear mix of its 8 corners' ``table`` rows. Backward: ``rows`` is the upstream gradient and
+    each corner's weighted share is added to ``table`` (the table gradient) atomically."""
+    offs, mask, level, cell, fraction, strides, table_level = level_cells(
         points, n_points, scales, resolutions, offsets, sizes, n_dense, BLOCK
     )
     for f in tl.static_range(N_FEATURES):
-        value = tl.zeros((BLOCK,), dtype=tl.float32)
+        column = rows + offs * row + level * N_FEATURES + f
+        if BACKWARD:
+            upstream = tl.load(column, mask=mask, other=0.0)
+        else:
+            value = tl.zeros((BLOCK,), dtype=tl.float32)
         for corner in tl.static_range(8):
-            slot, weight = corner_slot_weight(cell, fraction, strides, table, corner)
-            value += weight * tl.load(table_data + slot * N_FEATURES + f, mask=mask, other=0.0)
-        tl.store(out + offs * row + level * N_FEATURES + f, value, mask=mask)
-
-
-@triton.jit
-def backward_kernel(
-    points, grad_out, grad_table, scales, resolutions, offsets, sizes, n_dense, n_points, row,
-    N_FEATURES: tl.constexpr, BLOCK: tl.constexpr,
-):  # fmt: skip
-    offs, mask, level, cell, fraction, strides, table = level_cells(
-        points, n_points, scales, resolutions, offsets, sizes, n_dense, BLOCK
-    )
-    for f in tl.static_range(N_FEATURES):
-        upstream = tl.load(grad_out + offs * row + level * N_FEATURES + f, mask=mask, other=0.0)
-        for corner in tl.static_range(8):
-            slot, weight = corner_slot_weight(cell, fraction, strides, table, corner)
-            tl.atomic_add(grad_table + slot * N_FEATURES + f, weight * upstream, mask=mask)
+            slot, weight = corner_slot_weight(cell, fraction, strides, table_level, corner)
+            entry = table + slot * N_FEATURES + f
+            if BACKWARD:
+                tl.atomic_add(entry, weight * upstream, mask=mask)
+            else:
+                value += weight * tl.load(entry, mask=mask, other=0.0)
+        if not BACKWARD:
+            tl.store(column, value, mask=mask)
