@@ -126,7 +126,8 @@ def render_rays(
     ``extra_points`` (E, 3) (training): points whose geometry the losses need besides the samples'
     (eikonal, Taylor). They go through ``sdf_fn`` in the samples' call, because every call pays a
     zeroed hash-table gradient and its accumulation in the backward pass: one call instead of three
-    measured ~4 ms less per demo step of ~55 ms. Their outputs are ``RayRender.extra_geometry``.
+    made a demo step 45 ms instead of 49 (interleaved in one process). Their outputs are
+    ``RayRender.extra_geometry``.
     """
     if extra_points is not None and termination_threshold is not None:
         raise ValueError("extra_points are for training renders; early termination is for evaluation")
