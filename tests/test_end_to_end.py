@@ -65,11 +65,13 @@ def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
     rgb = [value for _, value in scalars(run_dir, "train/rgb")]
     assert sum(rgb[-10:]) / 10 < 0.8 * sum(rgb[:3]) / 3
     assert metrics["global_step"] == 250
-    # The initial sphere scores Chamfer ~0.044 and F-score(2% of the radius) ~0.11 on this scene;
-    # a calibration run of this test (with the demo's mask loss) gave 0.0278, 0.40 and 19.3 dB.
-    assert metrics["mesh/overall"] < 0.036
-    assert metrics["mesh/fscore_0.02"] > 0.25
-    assert metrics["test/psnr"] > 18.0
+    # After one step this run scores Chamfer 0.053, F-score(2% of the radius) 0.06 and 12.0 dB. After
+    # 250 steps, seeds 0-3 and 42 of this commit and of the one before it (ten runs): Chamfer
+    # 0.027-0.035, F-score 0.23-0.41, 17.2-19.2 dB. The bounds lie between the two groups; the former
+    # 0.25 and 18.0 dB sat inside the trained runs' spread, and 6 of the 10 runs missed one of them.
+    assert metrics["mesh/overall"] < 0.038
+    assert metrics["mesh/fscore_0.02"] > 0.2
+    assert metrics["test/psnr"] > 16.5
     for name in ("mesh/mesh_world.ply", "mesh/mesh_scene.ply", "config.yaml", "checkpoints/last.ckpt"):
         assert (run_dir / name).is_file(), name
     assert len(list((run_dir / "renders").glob("*_pred.png"))) == 2
