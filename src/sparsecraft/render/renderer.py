@@ -58,7 +58,7 @@ class RayRender:
     termination or chunking): ray_indices (S,), sample_gradients (S, 3) raw SDF gradients, sample_sdf,
     sample_weights, sample_alpha (S,), and sample_colours, the colour function's other outputs by name
     (e.g. "specular_logit" (S, 1)). extra_geometry: ``sdf_fn`` of the ``extra_points`` given to
-    ``render_rays`` (sdf (E,), gradient (E, 3), feature (E, F))), else None.
+    ``render_rays`` (sdf (E,), gradient (E, 3), feature (E, F)), else None.
     """
 
     rgb: torch.Tensor
