@@ -8,6 +8,7 @@ from __future__ import annotations
 from sparsecraft.fields.background import BackgroundField, contract_unbounded_sphere, trunc_exp
 from sparsecraft.fields.hash_grid import (
     HashGrid,
+    HashGridLayout,
     per_level_scale_from_resolutions,
     progressive_active_levels,
     progressive_fd_eps,
@@ -22,6 +23,7 @@ from sparsecraft.fields.tcnn_backend import TcnnHashGrid, make_hash_grid, tcnn_a
 __all__ = [
     "BackgroundField",
     "HashGrid",
+    "HashGridLayout",
     "MLP",
     "RadianceField",
     "SDFField",

@@ -7,17 +7,21 @@ and mapped to [0, 1]^3 for a small progressive hash grid. A density MLP gives 8 
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sparsecraft.fields.hash_grid import HashGridLayout
 from sparsecraft.fields.mlp import MLP
 from sparsecraft.fields.sh import sh_output_dim, spherical_harmonics
 from sparsecraft.fields.tcnn_backend import make_hash_grid
 
 TRUNC_EXP_MAX_EXPONENT = 15.0
+# The official background grid, 16 levels up to resolution 64; the other settings as the SDF's grid.
+BACKGROUND_GRID_LAYOUT = HashGridLayout(n_levels=16, finest_resolution=64)
 
 
 class _TruncExp(torch.autograd.Function):
@@ -59,11 +63,6 @@ class BackgroundField(nn.Module):
     def __init__(
         self,
         radius: float = 1.0,
-        n_levels: int = 16,
-        n_features_per_level: int = 2,
-        log2_hashmap_size: int = 19,
-        base_resolution: int = 4,
-        finest_resolution: int = 64,
         backend: str = "torch",
         density_hidden_dim: int = 64,
         density_n_hidden_layers: int = 1,
@@ -75,7 +74,10 @@ class BackgroundField(nn.Module):
         active_levels: int | None = None,
         device: torch.device | str | None = None,
         tcnn_dtype: str | None = None,
+        **layout: int,
     ) -> None:
+        """layout: the hash grid's :class:`~sparsecraft.fields.hash_grid.HashGridLayout` fields by name
+        (n_levels, ..., finest_resolution); those not given are ``BACKGROUND_GRID_LAYOUT``'s."""
         super().__init__()
         self.radius = float(radius)
         self.density_bias = float(density_bias)
@@ -84,13 +86,9 @@ class BackgroundField(nn.Module):
         self.encoding = make_hash_grid(
             backend,
             device,
-            n_levels=n_levels,
-            n_features_per_level=n_features_per_level,
-            log2_hashmap_size=log2_hashmap_size,
-            base_resolution=base_resolution,
-            finest_resolution=finest_resolution,
             active_levels=active_levels,
             tcnn_dtype=tcnn_dtype,
+            **{**asdict(BACKGROUND_GRID_LAYOUT), **layout},
         )
         self.density_mlp = MLP(
             self.encoding.output_dim, self.feature_dim, density_hidden_dim, density_n_hidden_layers, "relu"

@@ -19,6 +19,7 @@ The progressive schedule of SparseCraft (method brief, section 3) lives here too
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -97,26 +98,36 @@ def progressive_fd_eps(
     return float(2.0 * radius / (base_resolution * per_level_scale ** (active_levels - 1)))
 
 
+@dataclass(frozen=True)
+class HashGridLayout:
+    """The tcnn ``HashGrid`` settings that fix a grid's shape, with the DTU values as defaults.
+
+    Every backend (:class:`HashGrid`, the fused and tcnn grids), ``make_hash_grid`` and the fields that own
+    a grid take these as keyword arguments of the same names, which is also how the configs spell them.
+    """
+
+    n_levels: int = 32
+    n_features_per_level: int = 2
+    log2_hashmap_size: int = 19
+    base_resolution: int = 4
+    finest_resolution: int = 2048
+
+
 class ProgressiveLevelState:
     """What the hash-grid backends share (a mixin for an nn.Module): the tcnn-style configuration and the
     level geometry it implies (:meth:`init_layout`), and the progressive level mask: ``active_levels`` is
     a checkpointed buffer, levels >= it output zeros."""
 
-    def init_layout(
-        self,
-        n_levels: int,
-        n_features_per_level: int,
-        log2_hashmap_size: int,
-        base_resolution: int,
-        finest_resolution: int,
-    ) -> list[float]:
+    def init_layout(self, layout: HashGridLayout) -> list[float]:
         """Set the configuration and each level's resolution and table size; returns the level scales (L,)."""
-        self.n_levels = int(n_levels)
-        self.n_features_per_level = int(n_features_per_level)
-        self.log2_hashmap_size = int(log2_hashmap_size)
-        self.base_resolution = int(base_resolution)
-        self.finest_resolution = int(finest_resolution)
-        self.per_level_scale = per_level_scale_from_resolutions(base_resolution, finest_resolution, n_levels)
+        self.n_levels = int(layout.n_levels)
+        self.n_features_per_level = int(layout.n_features_per_level)
+        self.log2_hashmap_size = int(layout.log2_hashmap_size)
+        self.base_resolution = int(layout.base_resolution)
+        self.finest_resolution = int(layout.finest_resolution)
+        self.per_level_scale = per_level_scale_from_resolutions(
+            layout.base_resolution, layout.finest_resolution, layout.n_levels
+        )
         self.output_dim = self.n_levels * self.n_features_per_level
         scales = tcnn_level_scales(self.n_levels, self.base_resolution, self.per_level_scale)
         self.level_resolutions = [grid_resolution(scale) for scale in scales]
@@ -171,26 +182,25 @@ class HashGrid(ProgressiveLevelState, nn.Module):
 
     def __init__(
         self,
-        n_levels: int = 32,
-        n_features_per_level: int = 2,
-        log2_hashmap_size: int = 19,
-        base_resolution: int = 4,
-        finest_resolution: int = 2048,
+        *,
         active_levels: int | None = None,
         skip_inactive_levels: bool = True,
         init_scale: float = 1e-4,
+        **layout: int,
     ) -> None:
+        """layout: the :class:`HashGridLayout` fields by name (n_levels, ..., finest_resolution)."""
         super().__init__()
-        if not 1 <= log2_hashmap_size <= MAX_LOG2_HASHMAP_SIZE:
+        grid_layout = HashGridLayout(**layout)
+        if not 1 <= grid_layout.log2_hashmap_size <= MAX_LOG2_HASHMAP_SIZE:
             raise ConfigError(
                 f"hash grid: log2_hashmap_size must be in [1, {MAX_LOG2_HASHMAP_SIZE}], "
-                f"got {log2_hashmap_size}"
+                f"got {grid_layout.log2_hashmap_size}"
             )
-        if n_features_per_level < 1:
-            raise ConfigError(f"hash grid: n_features_per_level must be >= 1, got {n_features_per_level}")
-        scales = self.init_layout(
-            n_levels, n_features_per_level, log2_hashmap_size, base_resolution, finest_resolution
-        )
+        if grid_layout.n_features_per_level < 1:
+            raise ConfigError(
+                f"hash grid: n_features_per_level must be >= 1, got {grid_layout.n_features_per_level}"
+            )
+        scales = self.init_layout(grid_layout)
         self.skip_inactive_levels = bool(skip_inactive_levels)
         self.level_offsets = [0]
         for size in self.level_table_sizes[:-1]:

@@ -40,11 +40,6 @@ class SDFField(nn.Module):
     def __init__(
         self,
         radius: float = 1.0,
-        n_levels: int = 32,
-        n_features_per_level: int = 2,
-        log2_hashmap_size: int = 19,
-        base_resolution: int = 4,
-        finest_resolution: int = 2048,
         backend: str = "torch",
         hidden_dim: int = 64,
         n_hidden_layers: int = 1,
@@ -60,7 +55,10 @@ class SDFField(nn.Module):
         active_levels: int | None = None,
         device: torch.device | str | None = None,
         tcnn_dtype: str | None = "float32",
+        **layout: int,
     ) -> None:
+        """layout: the hash grid's :class:`~sparsecraft.fields.hash_grid.HashGridLayout` fields by name
+        (n_levels, ..., finest_resolution; the DTU grid by default)."""
         super().__init__()
         if radius <= 0:
             raise ConfigError(f"SDFField radius must be positive, got {radius}")
@@ -78,15 +76,7 @@ class SDFField(nn.Module):
         self.feature_dim = int(feature_dim)
         self.output_feature_dim = self.feature_dim + 3
         self.encoding = make_hash_grid(
-            backend,
-            device,
-            n_levels=n_levels,
-            n_features_per_level=n_features_per_level,
-            log2_hashmap_size=log2_hashmap_size,
-            base_resolution=base_resolution,
-            finest_resolution=finest_resolution,
-            active_levels=active_levels,
-            tcnn_dtype=tcnn_dtype,
+            backend, device, active_levels=active_levels, tcnn_dtype=tcnn_dtype, **layout
         )
         mlp_in = self.encoding.output_dim + (3 if self.include_xyz else 0)
         self.mlp = MLP(

@@ -19,7 +19,7 @@ from torch import nn
 
 from sparsecraft.errors import ConfigError
 from sparsecraft.fields import fused_cpu
-from sparsecraft.fields.hash_grid import HashGrid, ProgressiveLevelState
+from sparsecraft.fields.hash_grid import HashGrid, HashGridLayout, ProgressiveLevelState
 
 log = logging.getLogger(__name__)
 
@@ -49,22 +49,18 @@ class TcnnHashGrid(ProgressiveLevelState, nn.Module):
 
     def __init__(
         self,
-        n_levels: int = 32,
-        n_features_per_level: int = 2,
-        log2_hashmap_size: int = 19,
-        base_resolution: int = 4,
-        finest_resolution: int = 2048,
+        *,
         active_levels: int | None = None,
         dtype: torch.dtype | None = None,
         seed: int = 1337,
+        **layout: int,
     ) -> None:
+        """layout: the :class:`HashGridLayout` fields by name (n_levels, ..., finest_resolution)."""
         super().__init__()
         tcnn = import_tcnn()
         if tcnn is None:
             raise ConfigError("hash grid backend 'tcnn': the tinycudann package is not importable")
-        self.init_layout(
-            n_levels, n_features_per_level, log2_hashmap_size, base_resolution, finest_resolution
-        )
+        self.init_layout(HashGridLayout(**layout))
         config = {
             "otype": "HashGrid",
             "n_levels": self.n_levels,
@@ -135,15 +131,12 @@ def make_hash_grid(
     backend: str = "auto",
     device: torch.device | str | None = None,
     *,
-    n_levels: int = 32,
-    n_features_per_level: int = 2,
-    log2_hashmap_size: int = 19,
-    base_resolution: int = 4,
-    finest_resolution: int = 2048,
     active_levels: int | None = None,
     tcnn_dtype: str | None = "float32",
+    **layout: int,
 ) -> HashGrid | TcnnHashGrid:
-    """Build a hash grid encoding with the given tcnn-style configuration.
+    """Build a hash grid encoding with the given tcnn-style configuration (``layout``: the
+    :class:`~sparsecraft.fields.hash_grid.HashGridLayout` fields by name, n_levels, ..., finest_resolution).
 
     backend:
     - 'torch': the pure-torch reference, any device;
@@ -170,15 +163,7 @@ def make_hash_grid(
         )
     grid_type = {"tcnn": TcnnHashGrid, "fused": fused_cpu.FusedHashGrid, "torch": HashGrid}[key]
     extra = {"dtype": TCNN_DTYPES.get(tcnn_dtype)} if key == "tcnn" else {}
-    return grid_type(
-        n_levels=n_levels,
-        n_features_per_level=n_features_per_level,
-        log2_hashmap_size=log2_hashmap_size,
-        base_resolution=base_resolution,
-        finest_resolution=finest_resolution,
-        active_levels=active_levels,
-        **extra,
-    )
+    return grid_type(active_levels=active_levels, **layout, **extra)
 
 
 @functools.lru_cache(maxsize=1)
