@@ -7,6 +7,7 @@ import torch
 
 from sparsecraft.callbacks.progressive import ProgressiveSchedule
 from sparsecraft.errors import MVSError
+from sparsecraft.mvs.cloud import MVSCues
 from sparsecraft.mvs.pairs import TaylorPairPool, queries_per_point_for
 from sparsecraft.schedules import ProgressiveLevels
 
@@ -20,7 +21,7 @@ def plane_cloud(count=400):
 
 def test_pool_pairs_queries_with_their_nearest_cue_point():
     points, normals, colours = plane_cloud()
-    pool = TaylorPairPool(points, normals, colours, queries_per_point=10, seed=1)
+    pool = TaylorPairPool(MVSCues(points, normals, colours), queries_per_point=10, seed=1)
     pool.regenerate(sigma=0.01)
     assert len(pool) == 4000
     pairs = pool.sample(5000)
@@ -35,19 +36,19 @@ def test_pool_pairs_queries_with_their_nearest_cue_point():
 def test_pool_errors_and_view_rule():
     points, normals, colours = plane_cloud()
     with pytest.raises(MVSError):
-        TaylorPairPool(points[:0], normals[:0], colours[:0])
+        TaylorPairPool(MVSCues(points[:0], normals[:0], colours[:0]))
     bad = points.clone()
     bad[3, 0] = float("nan")
     with pytest.raises(MVSError):
-        TaylorPairPool(bad, normals, colours)
+        TaylorPairPool(MVSCues(bad, normals, colours))
     with pytest.raises(MVSError):
-        TaylorPairPool(points, normals, colours).sample(10)
+        TaylorPairPool(MVSCues(points, normals, colours)).sample(10)
     assert queries_per_point_for(3) == 10 and queries_per_point_for(6) == 10 and queries_per_point_for(9) == 3
 
 
 def test_pool_sigma_follows_the_progressive_eps():
     points, normals, colours = plane_cloud()
-    pool = TaylorPairPool(points, normals, colours)
+    pool = TaylorPairPool(MVSCues(points, normals, colours))
     datamodule = SimpleNamespace(taylor_pool=pool, regenerate_taylor_pool=pool.regenerate)
     model = SimpleNamespace(set_progress=lambda *args: None)
     module = SimpleNamespace(model=model, log=lambda *args, **kwargs: None, logs_this_step=True)

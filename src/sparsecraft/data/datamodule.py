@@ -185,14 +185,7 @@ class SceneDataModule(L.LightningDataModule):
         if self.cue_output_dir is not None:
             self.cues.save_ply(Path(self.cue_output_dir) / "cues_world.ply", self.train_scene)
         per_point = self.queries_per_point or queries_per_point_for(self.train_scene.num_views)
-        self.taylor_pool = TaylorPairPool(
-            self.cues.points,
-            self.cues.normals,
-            self.cues.colours,
-            per_point,
-            radius=self.radius,
-            seed=self.seed,
-        )
+        self.taylor_pool = TaylorPairPool(self.cues, per_point, radius=self.radius, seed=self.seed)
 
     def setup_lpips(self) -> None:
         from sparsecraft.errors import EvaluationError

@@ -10,6 +10,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from sparsecraft.errors import MVSError
+from sparsecraft.mvs.cloud import MVSCues
 from sparsecraft.render.rng import random_integers
 
 
@@ -43,7 +44,8 @@ class CuePairs:
 
 
 class TaylorPairPool:
-    """Holds the cues (points (M, 3), normals (M, 3), colours (M, 3), scene frame) and a pool of pairs.
+    """Holds the cues (points (M, 3), normals (M, 3), colours (M, 3) of ``cues``, scene frame) and a pool
+    of pairs.
 
     ``regenerate(sigma)`` draws ``queries_per_point`` queries per point with standard deviation ``sigma``,
     clamped to the [-radius, radius] cube, and pairs each with its nearest MVS point through a KD-tree.
@@ -53,13 +55,12 @@ class TaylorPairPool:
 
     def __init__(
         self,
-        points: torch.Tensor,
-        normals: torch.Tensor,
-        colours: torch.Tensor,
+        cues: MVSCues,
         queries_per_point: int = 10,
         radius: float = 1.0,
         seed: int = 0,
     ) -> None:
+        points, normals, colours = cues.points, cues.normals, cues.colours
         if points.shape[0] == 0:
             raise MVSError("Taylor pair pool: the MVS cue cloud is empty")
         if not torch.isfinite(points).all():
