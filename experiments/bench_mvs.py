@@ -74,7 +74,7 @@ def sgbm_cues(scene, views):
     from sparsecraft.mvs.dense import select_sources, sphere_depth_range, to_gray
     from sparsecraft.mvs.fusion import fuse_depth_maps
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
-    from sparsecraft.scene.cameras import invert_rigid
+    from sparsecraft.scene.cameras import CameraViews, invert_rigid
 
     scene = scene.select(list(range(scene.num_views)) if views is None else views)
     gray = (to_gray(scene.images.float()).numpy() * 255).astype(np.uint8)
@@ -155,8 +155,7 @@ def sgbm_cues(scene, views):
         torch.stack(normals),
         torch.stack(normals_ok),
         scene.images.float(),
-        scene.intrinsics,
-        scene.scene_to_camera,
+        CameraViews(scene.intrinsics, scene.scene_to_camera, scene.height, scene.width),
     )
     points, normals, colours, _ = clean_cloud(fused["points"], fused["normals"], fused["colours"])
     return MVSCues(points, normals, colours, backend="sgbm", view_ids=[int(v) for v in scene.view_ids])

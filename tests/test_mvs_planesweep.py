@@ -14,7 +14,7 @@ from sparsecraft.mvs import PlaneSweepConfig, extract_cues
 from sparsecraft.mvs.dense import box_filter, select_sources, sphere_depth_range
 from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
 from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
-from sparsecraft.scene.cameras import intrinsics_matrix, invert_rigid, look_at, pixel_grid
+from sparsecraft.scene.cameras import CameraViews, intrinsics_matrix, invert_rigid, look_at, pixel_grid
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -112,9 +112,8 @@ def test_fusion_keeps_agreeing_pixels_and_drops_a_contradicted_one():
     depth[0, 18, 24] *= 1.05  # a wrong estimate the other view contradicts
     normals = torch.zeros(2, 36, 48, 3)
     normals[..., 2] = -1.0
-    fused = fuse_depth_maps(
-        depth, valid, normals, valid, scene.images, scene.intrinsics, scene_to_camera, voxel_size=0.0
-    )
+    cameras = CameraViews(scene.intrinsics, scene_to_camera, scene.height, scene.width)
+    fused = fuse_depth_maps(depth, valid, normals, valid, scene.images, cameras, voxel_size=0.0)
     assert fused["points"][:, 2].abs().max() < 1e-3  # every kept point lies on the plane
     wrong = backproject_depth(depth[0], scene.intrinsics[0], invert_rigid(scene_to_camera[0]))[18, 24]
     assert (fused["points"] - wrong).norm(dim=-1).min() > 0.01  # the contradicted pixel is gone

@@ -11,7 +11,6 @@ the camera plane are skipped: every mesh evaluated here lies in front of its cam
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -19,6 +18,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from sparsecraft.errors import EvaluationError
+from sparsecraft.scene.cameras import CameraViews
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -161,20 +161,6 @@ def chamfer(
 
 
 # --- visibility ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CameraViews:
-    """Pinhole cameras of one image size, looking at a mesh from its frame (the scene frame).
-
-    intrinsics: (N, 3, 3) OpenCV, or (3, 3) shared by every view; scene_to_camera: (N, 4, 4), or (4, 4)
-    for one view; height, width: the images' size in pixels.
-    """
-
-    intrinsics: torch.Tensor | ArrayLike
-    scene_to_camera: torch.Tensor | ArrayLike
-    height: int
-    width: int
 
 
 def _camera_arrays(

@@ -235,12 +235,14 @@ def colours_from_views(points: torch.Tensor, scene: Scene, visibility: torch.Ten
     projects into). Returns (M, 3) float32.
     """
     from sparsecraft.mvs.normals import in_view
-    from sparsecraft.scene.cameras import project
+    from sparsecraft.scene.cameras import CameraViews, project
 
     intrinsics = scene.intrinsics.to(torch.float64)
     scene_to_camera = scene.scene_to_camera.to(torch.float64)
     pixels, _ = project(points.to(torch.float64), intrinsics, scene_to_camera)  # (N, M, 2)
-    inside = in_view(points.to(torch.float64), intrinsics, scene_to_camera, scene.height, scene.width)
+    inside = in_view(
+        points.to(torch.float64), CameraViews(intrinsics, scene_to_camera, scene.height, scene.width)
+    )
     use = visibility & inside
     use = torch.where(use.any(1, keepdim=True), use, inside)
     images = scene.images.to(torch.float32).permute(0, 3, 1, 2)  # (N, 3, H, W)

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from sparsecraft.cpp_extensions import load_cpp_extension
 from sparsecraft.mvs.cloud import BackendConfig
-from sparsecraft.scene.cameras import invert_rigid, pixel_grid
+from sparsecraft.scene.cameras import CameraViews, invert_rigid, pixel_grid
 
 if TYPE_CHECKING:
     from sparsecraft.scene.scene import Scene
@@ -372,8 +372,10 @@ def fused_cloud(
     from sparsecraft.mvs.fusion import fuse_depth_maps
 
     started = time.perf_counter()
+    height, width = depth.shape[1:]
+    cameras = CameraViews(views.intrinsics, views.scene_to_camera, height, width)
     fused = fuse_depth_maps(
-        depth, valid, normals, normals_valid, views.images, views.intrinsics, views.scene_to_camera,
+        depth, valid, normals, normals_valid, views.images, cameras,
         max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
         min_consistent=cfg.min_consistent, voxel_size=cfg.voxel_size,
     )  # fmt: skip

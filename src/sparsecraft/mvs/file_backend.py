@@ -45,6 +45,7 @@ def cues_from_file(scene: Scene, cfg: FileConfig) -> dict:
     from sparsecraft.mvs.colmap_backends import colours_from_views
     from sparsecraft.mvs.normals import orient_towards_cameras, pca_normals, zbuffer_visibility
     from sparsecraft.mvs.ply import read_ply
+    from sparsecraft.scene.cameras import CameraViews
 
     if not cfg.path:
         raise ConfigError("mvs.path: the file backend needs the path of a PLY point cloud (world frame)")
@@ -67,9 +68,10 @@ def cues_from_file(scene: Scene, cfg: FileConfig) -> dict:
     )  # fmt: skip
     points, normals = transform_cloud(scene.world_to_scene, world_points, world_normals)
     points, normals = points.double(), normals.double()
-    visibility = zbuffer_visibility(
-        points, scene.intrinsics.to(torch.float64), scene.scene_to_camera, scene.height, scene.width
+    cameras = CameraViews(
+        scene.intrinsics.to(torch.float64), scene.scene_to_camera, scene.height, scene.width
     )
+    visibility = zbuffer_visibility(points, cameras)
     if has_normals:
         # Files may store unit normals with NaNs or zeros here and there: estimate only those.
         bad = ~torch.isfinite(normals).all(-1) | (normals.norm(dim=-1) < 0.5)

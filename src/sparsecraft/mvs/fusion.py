@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from sparsecraft.mvs.normals import backproject_depth
-from sparsecraft.scene.cameras import invert_rigid
+from sparsecraft.scene.cameras import CameraViews, invert_rigid
 
 
 def _project(
@@ -43,8 +43,7 @@ def fuse_depth_maps(
     normals: torch.Tensor,
     normals_valid: torch.Tensor,
     images: torch.Tensor,
-    intrinsics: torch.Tensor,
-    scene_to_camera: torch.Tensor,
+    cameras: CameraViews,
     max_reproj_px: float = 1.0,
     max_relative_depth: float = 0.01,
     min_consistent: int = 1,
@@ -53,15 +52,16 @@ def fuse_depth_maps(
     """Fuse per-view depth maps.
 
     depth: (N, H, W); valid: (N, H, W) bool; normals: (N, H, W, 3) scene frame; normals_valid: (N, H, W);
-    images: (N, H, W, 3) in [0, 1]; intrinsics: (N, 3, 3); scene_to_camera: (N, 4, 4).
+    images: (N, H, W, 3) in [0, 1]; cameras: the N views as tensors, intrinsics (N, 3, 3) and
+    scene_to_camera (N, 4, 4), of the depth maps' size.
     Returns dict with points, normals, colours (M, 3) float32, num_views (M,) the number of views that
     agreed on each point, and voxel_size used.
     """
     num_views, height, width = depth.shape
     dtype = torch.float32
     depth = depth.to(dtype)
-    intrinsics = intrinsics.to(dtype)
-    scene_to_camera = scene_to_camera.to(dtype)
+    intrinsics = cameras.intrinsics.to(dtype)
+    scene_to_camera = cameras.scene_to_camera.to(dtype)
     camera_to_scene = invert_rigid(scene_to_camera)
     all_points, all_normals, all_colours, all_counts = [], [], [], []
     for ref in range(num_views):

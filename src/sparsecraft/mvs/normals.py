@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from sparsecraft.scene.cameras import pixel_grid, project
+from sparsecraft.scene.cameras import CameraViews, pixel_grid, project
 
 
 def backproject_depth(
@@ -135,46 +135,41 @@ def orient_towards_cameras(
     return torch.where(flip[:, None], -normals, normals)
 
 
-def in_view(
-    points: torch.Tensor, intrinsics: torch.Tensor, world_to_camera: torch.Tensor, height: int, width: int
-) -> torch.Tensor:
+def in_view(points: torch.Tensor, cameras: CameraViews) -> torch.Tensor:
     """Whether each point projects in front of and inside each camera.
 
-    points: (M, 3); intrinsics: (N, 3, 3); world_to_camera: (N, 4, 4). Returns (M, N) bool.
+    points: (M, 3) in the cameras' scene frame; cameras: N views as tensors, intrinsics (N, 3, 3) and
+    scene_to_camera (N, 4, 4). Returns (M, N) bool.
     """
-    pixels, depth = project(points, intrinsics, world_to_camera)
+    pixels, depth = project(points, cameras.intrinsics, cameras.scene_to_camera)
     inside = (
         (depth > 1e-6)
         & (pixels[..., 0] >= 0)
-        & (pixels[..., 0] <= width)
+        & (pixels[..., 0] <= cameras.width)
         & (pixels[..., 1] >= 0)
-        & (pixels[..., 1] <= height)
+        & (pixels[..., 1] <= cameras.height)
     )
     return inside.T
 
 
 def zbuffer_visibility(
-    points: torch.Tensor,
-    intrinsics: torch.Tensor,
-    world_to_camera: torch.Tensor,
-    height: int,
-    width: int,
-    splat: int = 5,
-    relative_tolerance: float = 0.01,
+    points: torch.Tensor, cameras: CameraViews, splat: int = 5, relative_tolerance: float = 0.01
 ) -> torch.Tensor:
     """Which cameras see each point of a cloud, with the cloud itself as the occluder: a point is visible
     when it projects inside the image and is no farther than ``relative_tolerance`` behind the nearest
     point splatted (``splat`` x ``splat`` pixels, which closes the holes of sparse clouds) at its pixel.
 
-    points: (M, 3); intrinsics: (N, 3, 3); world_to_camera: (N, 4, 4). Returns (M, N) bool.
+    points: (M, 3) in the cameras' scene frame; cameras: N views as tensors, intrinsics (N, 3, 3) and
+    scene_to_camera (N, 4, 4). Returns (M, N) bool.
     """
-    pixels, depth = project(points, intrinsics, world_to_camera)
-    inside = in_view(points, intrinsics, world_to_camera, height, width).T  # (N, M)
+    height, width = cameras.height, cameras.width
+    pixels, depth = project(points, cameras.intrinsics, cameras.scene_to_camera)
+    inside = in_view(points, cameras).T  # (N, M)
     cols = pixels[..., 0].floor().long().clamp(0, width - 1)
     rows = pixels[..., 1].floor().long().clamp(0, height - 1)
     flat = rows * width + cols
     visible = torch.zeros_like(inside)
-    for view in range(len(intrinsics)):
+    for view in range(len(cameras.intrinsics)):
         use = inside[view]
         zbuffer = torch.full((height * width,), float("inf"), dtype=depth.dtype, device=depth.device)
         zbuffer.scatter_reduce_(0, flat[view, use], depth[view, use], reduce="amin")

@@ -5,6 +5,7 @@ All functions are pure and work on torch tensors; batch dimensions are explicit 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -17,6 +18,20 @@ if TYPE_CHECKING:
 
 # Flips y and z: OpenGL camera axes (x right, y up, z backward) <-> OpenCV camera axes.
 OPENGL_TO_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+
+
+@dataclass(frozen=True)
+class CameraViews:
+    """Pinhole cameras of one image size, looking at the scene frame (at a mesh or a point cloud in it).
+
+    intrinsics: (N, 3, 3) OpenCV, or (3, 3) shared by every view; scene_to_camera: (N, 4, 4), or (4, 4)
+    for one view; height, width: the images' size in pixels.
+    """
+
+    intrinsics: torch.Tensor | ArrayLike
+    scene_to_camera: torch.Tensor | ArrayLike
+    height: int
+    width: int
 
 
 def invert_rigid(transform: torch.Tensor) -> torch.Tensor:
