@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from sparsecraft.cpp_extensions import load_cpp_extension
 from sparsecraft.mvs.cloud import BackendConfig
-from sparsecraft.scene.cameras import CameraViews, invert_rigid, pixel_grid
+from sparsecraft.scene.cameras import CameraViews, invert_rigid, pixel_grid, xy_grid
 
 if TYPE_CHECKING:
     from sparsecraft.scene.scene import Scene
@@ -148,8 +148,7 @@ def window_offsets(
     """Pixel offsets (window*window, 2) as (dx, dy) of a square window with the given sample spacing."""
     half = window // 2
     steps = torch.arange(-half, half + 1, dtype=dtype, device=device) * dilation
-    dy, dx = torch.meshgrid(steps, steps, indexing="ij")
-    return torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)
+    return xy_grid(steps, steps).reshape(-1, 2)
 
 
 def window_corners(window: int) -> list[int]:

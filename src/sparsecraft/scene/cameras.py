@@ -101,6 +101,13 @@ def project(
     return pix[..., :2] / safe_z, depth
 
 
+def xy_grid(row_values: torch.Tensor, column_values: torch.Tensor) -> torch.Tensor:
+    """Grid (R, C, 2) whose entry [r, c] is (column_values[c], row_values[r]): image (x, y) order, rows
+    first, as pixel coordinates and window offsets are laid out."""
+    ys, xs = torch.meshgrid(row_values, column_values, indexing="ij")
+    return torch.stack([xs, ys], dim=-1)
+
+
 def pixel_grid(
     height: int,
     width: int,
@@ -108,12 +115,10 @@ def pixel_grid(
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
     """Pixel-centre coordinates (H, W, 2) as (x, y) = (col + 0.5, row + 0.5)."""
-    ys, xs = torch.meshgrid(
+    return xy_grid(
         torch.arange(height, dtype=dtype, device=device) + 0.5,
         torch.arange(width, dtype=dtype, device=device) + 0.5,
-        indexing="ij",
     )
-    return torch.stack([xs, ys], dim=-1)
 
 
 def rays_from_pixels(
