@@ -169,10 +169,9 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
     # The extension must compute the torch reference's function on the windows PatchMatch really scores
     # (slanted planes, sources at a 35-degree baseline, windows leaving the image), plus planes behind
     # the camera.
-    import sparsecraft.mvs.patchmatch as patchmatch
-    from sparsecraft.mvs.dense import ncc_extension
+    from sparsecraft.mvs import dense
 
-    if ncc_extension() is None:
+    if dense.ncc_extension() is None:
         pytest.skip("the C++ ZNCC cannot be built here (no compiler): the torch function is used")
     calls = []
 
@@ -180,7 +179,7 @@ def test_the_cpp_ncc_scores_as_the_torch_function_on_patchmatch_windows(monkeypa
         calls.append(args)
         return slanted_window_ncc(*args, kernel="torch")
 
-    monkeypatch.setattr(patchmatch, "slanted_window_ncc", recording)
+    monkeypatch.setattr(dense, "slanted_window_ncc", recording)
     scene = render_plane_scene([0.6, 0.0, -0.8], size=(64, 48), azimuths=(-17.5, 0.0, 17.5))
     config = PatchMatchConfig(
         min_points=1, num_threads=1, iterations=1, fine_iterations=1, geometric_iterations=0

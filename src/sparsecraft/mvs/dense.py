@@ -38,6 +38,10 @@ class DenseStereoConfig(BackendConfig):
         point must be reproduced by at least ``min_consistent`` other views' depth maps within these
         tolerances. voxel_size: duplicate-merging voxel in scene units; None uses half the median pixel
         footprint.
+    window: side (odd, pixels) of the square ZNCC window a backend matches with, and of the texture test
+        (``min_texture_std``). top_k: sources averaged per pixel, the best ones (each backend caps it).
+    sigma_colour: bilateral weighting of the slanted-window ZNCC (``reference_windows``) by intensity
+        difference to the centre pixel (intensities in [0, 1]; None or 0: only the Gaussian spatial weight).
     use_masks: restrict to the scene's masks.
     device: torch device; None uses the scene images' device.
     num_threads: torch CPU threads while the backend runs; None: torch's setting capped to the cores idle
@@ -50,6 +54,9 @@ class DenseStereoConfig(BackendConfig):
     max_relative_depth: float = 0.01
     min_consistent: int = 1
     voxel_size: float | None = None
+    window: int = 7
+    top_k: int = 2
+    sigma_colour: float | None = 0.2
     use_masks: bool = False
     device: str | None = None
     num_threads: int | None = None

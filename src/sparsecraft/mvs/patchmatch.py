@@ -28,17 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from sparsecraft.errors import MVSError
-from sparsecraft.mvs.dense import (
-    DenseStereoConfig,
-    fused_cloud,
-    reference_windows,
-    resized_intrinsics,
-    slanted_window_ncc,
-    sphere_depth_range,
-    stereo_views,
-    weighted_window,
-    window_std,
-)
+from sparsecraft.mvs import dense
 from sparsecraft.progress import report
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid
 from sparsecraft.threads import cpu_threads
@@ -52,15 +42,15 @@ NEIGHBOUR_OFFSETS = ((0, -1), (0, 1), (-1, 0), (1, 0), (0, -5), (0, 5), (-5, 0),
 
 
 @dataclass
-class PatchMatchConfig(DenseStereoConfig):
+class PatchMatchConfig(dense.DenseStereoConfig):
     """Settings of the ``patchmatch`` backend, beyond those of DenseStereoConfig (all fields but
     cache_dir, min_points, device, chunk and num_threads, which do not change the cloud, key the cache).
 
     num_sources: other views matched against each reference (the nearest by viewing angle).
-    top_k: sources averaged per pixel, the best ones (at most half of the sources, rounded up, so a pixel
-        that only one source sees is still scored).
-    window / dilation: side (odd) and sample spacing of the square matching window, in pixels of each
-        pyramid level. sigma_colour: bilateral weighting by intensity difference to the centre pixel.
+    top_k (DenseStereoConfig): at most half of the sources, rounded up, so a pixel that only one source sees
+        is still scored.
+    window (DenseStereoConfig) / dilation: side and sample spacing of the square matching window, in pixels
+        of each pyramid level.
     coarse_max_size: the pyramid halves the images until their longer side is at most this.
     iterations: red-black sweeps at the coarsest level; fine_iterations: at each finer level.
     geometric_iterations: sweeps at full size after every view has a depth map, each source's ZNCC
@@ -75,10 +65,7 @@ class PatchMatchConfig(DenseStereoConfig):
 
     backend: str = "patchmatch"
     num_sources: int = 4
-    top_k: int = 2
-    window: int = 7
     dilation: int = 1
-    sigma_colour: float | None = 0.2
     coarse_max_size: int = 200
     iterations: int = 6
     fine_iterations: int = 2
@@ -173,7 +160,7 @@ def score_planes(
     normals: (K, P, 3) camera coordinates; inverse: (K, P) inverse z-depths at the pixel centres.
     Returns (K, P): the mean of each hypothesis's best ``top_k`` source scores, -1 where it is unusable.
     """
-    windows = reference_windows(
+    windows = dense.reference_windows(
         level.reference, rows, cols, offsets, spatial_weights, level.inverse_k, cfg.sigma_colour
     )
     facing = torch.einsum("kpc,pqc->kpq", normals, windows.rays)
@@ -181,7 +168,7 @@ def score_planes(
     # A window ray q meets the plane through the centre's point at z = (n.centre_ray / n.ray_q) / inverse.
     depth_ratio = (normals * windows.centre_rays[None]).sum(-1, keepdim=True) / facing  # (K, P, Q)
     projected_rays = torch.einsum("sij,pqj->spqi", level.warp, windows.rays)
-    ncc = slanted_window_ncc(
+    ncc = dense.slanted_window_ncc(
         windows.weights, windows.weighted_ref, windows.ref_norm, level.sources, projected_rays,
         level.src_offsets, depth_ratio, inverse.clamp_min(1e-8), corners,
     )  # fmt: skip
@@ -301,7 +288,7 @@ def patchmatch_level(
     step_offset: sweeps already done at coarser levels; perturbations shrink by half with every sweep.
     """
     height, width = level.reference.shape
-    offsets, spatial_weights, corners = weighted_window(
+    offsets, spatial_weights, corners = dense.weighted_window(
         cfg.window, cfg.dilation, torch.float32, level.reference.device
     )
     parity = (
@@ -352,7 +339,7 @@ def image_pyramid(gray: torch.Tensor, intrinsics: torch.Tensor, coarse_max_size:
     return [
         PyramidLevel(
             gray if size == full else F.interpolate(gray[:, None], size=size, mode="area")[:, 0],
-            resized_intrinsics(intrinsics, size, full),
+            dense.resized_intrinsics(intrinsics, size, full),
         )
         for size in pyramid_sizes(*full, coarse_max_size)
     ]
@@ -371,8 +358,8 @@ def _make_level(
     size = height, width = tuple(gray.shape[1:])
     camera_to_scene = invert_rigid(scene_to_camera)
     ref_to_src = scene_to_camera[sources] @ camera_to_scene[ref]
-    near, far, hit = sphere_depth_range(k[ref], scene_to_camera[ref], height, width, cfg.radius)
-    candidate = hit & (window_std(gray[ref : ref + 1], cfg.window)[0] >= cfg.min_texture_std)
+    near, far, hit = dense.sphere_depth_range(k[ref], scene_to_camera[ref], height, width, cfg.radius)
+    candidate = hit & (dense.window_std(gray[ref : ref + 1], cfg.window)[0] >= cfg.min_texture_std)
     if mask is not None:
         small = F.interpolate(mask[None, None].float(), size=size, mode="area")[0, 0]
         candidate &= small > 0
@@ -471,7 +458,7 @@ def run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
 
 
 def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
-    stereo = stereo_views(scene, cfg, cfg.num_sources)
+    stereo = dense.stereo_views(scene, cfg, cfg.num_sources)
     sources = stereo.sources
     generator = torch.Generator(device=stereo.device).manual_seed(cfg.seed)
     chunk = cfg.chunk if stereo.device.type == "cpu" else 8 * cfg.chunk
@@ -512,7 +499,7 @@ def _run_patchmatch(scene: Scene, cfg: PatchMatchConfig) -> dict:
         "photometric_seconds": round(photometric_seconds, 3),
         "geometric_seconds": round(time.perf_counter() - started - photometric_seconds, 3),
     }
-    result = fused_cloud(stereo, depth, valid, normals, valid, cfg, info)
+    result = dense.fused_cloud(stereo, depth, valid, normals, valid, cfg, info)
     result["score"] = torch.stack([planes.score for planes, _ in results])
     return result
 

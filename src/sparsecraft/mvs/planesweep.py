@@ -20,18 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from sparsecraft.errors import MVSError
-from sparsecraft.mvs.dense import (
-    DenseStereoConfig,
-    box_filter,
-    fused_cloud,
-    reference_windows,
-    resized_intrinsics,
-    slanted_window_ncc,
-    sphere_depth_range,
-    stereo_views,
-    weighted_window,
-    window_std,
-)
+from sparsecraft.mvs import dense
 from sparsecraft.scene.cameras import pixel_grid
 from sparsecraft.threads import cpu_threads
 
@@ -40,7 +29,7 @@ if TYPE_CHECKING:
 
 
 @dataclass
-class PlaneSweepConfig(DenseStereoConfig):
+class PlaneSweepConfig(dense.DenseStereoConfig):
     """Settings of the ``planesweep`` backend, beyond those of DenseStereoConfig (all fields but
     cache_dir, min_points, device, chunk, tile_rows and num_threads, which do not change the cloud, key the
     cache).
@@ -50,16 +39,16 @@ class PlaneSweepConfig(DenseStereoConfig):
         ``depth_step_px`` pixels apart in the sources (capped at ``max_depths``).
     sweep_max_size: images whose longer side exceeds this are swept at a reduced size (by the smallest
         integer factor that fits) and refined at full size; None sweeps at full size.
-    window: side of the square ZNCC window (odd, pixels). top_k: sources averaged per pixel (the best ones).
-    min_ncc: aggregated ZNCC below this is rejected.
+    window (DenseStereoConfig): the fronto-parallel sweep's window. min_ncc: aggregated ZNCC below this is
+        rejected.
     normal_step: pixel offset of the central differences for depth-map normals; depth_smoothing: radius of
         the edge-aware depth smoothing applied before normals (not to the points).
     coarse_min_ncc: fronto-parallel sweep scores below this are not refined.
     refine_iterations / refine_step_fraction / refine_window / refine_dilation: slanted-window refinement
         (PatchMatch-like, planes follow the current depth map's normals): the first iteration searches
         +-1 sweep step at refine_step_fraction spacing, later ones +-2 samples at half the previous spacing.
-    sigma_colour: bilateral weighting of the refinement's ZNCC windows by intensity difference to the
-        centre pixel (intensities in [0, 1]; None or 0: only the Gaussian spatial weight).
+    sigma_colour (DenseStereoConfig): weights the refinement's windows only (the sweep's box windows are
+        unweighted).
     chunk: planes per batch; tile_rows: reference rows per band (None: about 200k pixels per band,
         bounding memory).
     """
@@ -70,8 +59,6 @@ class PlaneSweepConfig(DenseStereoConfig):
     sweep_max_size: int | None = 640
     depth_step_px: float = 1.0
     max_depths: int = 512
-    window: int = 7
-    top_k: int = 2
     min_ncc: float = 0.5
     normal_step: int = 3
     depth_smoothing: int = 2
@@ -80,7 +67,6 @@ class PlaneSweepConfig(DenseStereoConfig):
     refine_step_fraction: float = 0.25
     refine_window: int = 7
     refine_dilation: int = 1
-    sigma_colour: float | None = 0.2
     chunk: int = 16
     tile_rows: int | None = None
 
@@ -143,8 +129,8 @@ def plane_sweep_depth(problem: SweepProblem, cfg: PlaneSweepConfig) -> DepthEsti
     b_vector = b_vector.float()
 
     window = cfg.window
-    ref_mean = box_filter(reference[None], window)[0]
-    ref_var = (box_filter((reference**2)[None], window)[0] - ref_mean**2).clamp_min(0)
+    ref_mean = dense.box_filter(reference[None], window)[0]
+    ref_var = (dense.box_filter((reference**2)[None], window)[0] - ref_mean**2).clamp_min(0)
     ref_std = ref_var.sqrt()
     near32, far32 = near.float(), far.float()
 
@@ -235,7 +221,7 @@ def _sweep_rows(
             source_images, grid.reshape(num_src, batch * rows, width, 2),
             mode="bilinear", padding_mode="border", align_corners=False,
         ).reshape(num_src * batch, rows, width)  # fmt: skip
-        moments = box_filter(torch.cat([warped, warped * warped, warped * reference]), window)
+        moments = dense.box_filter(torch.cat([warped, warped * warped, warped * reference]), window)
         src_mean, src_sq, src_ref = moments.split(num_src * batch)
         src_var = (src_sq - src_mean**2).clamp_min(0)
         cross = src_ref - src_mean * ref_mean
@@ -291,7 +277,9 @@ def refine_slanted(
     src_k = src_intrinsics.to(torch.float64)
     warp = (src_k @ ref_to_src[:, :3, :3].to(torch.float64)).to(dtype)  # (S, 3, 3) K_s R
     src_offsets = (src_k @ ref_to_src[:, :3, 3:].to(torch.float64))[..., 0].to(dtype)  # (S, 3) K_s t
-    offsets, spatial_weights, corners = weighted_window(cfg.refine_window, cfg.refine_dilation, dtype, device)
+    offsets, spatial_weights, corners = dense.weighted_window(
+        cfg.refine_window, cfg.refine_dilation, dtype, device
+    )
     steps = torch.arange(-num_steps, num_steps + 1, dtype=dtype, device=device)
     top_k = max(1, min(cfg.top_k, sources.shape[0]))
     new_depth = depth.clone()
@@ -300,7 +288,9 @@ def refine_slanted(
     rows, cols = torch.nonzero(active, as_tuple=True)
     for start in range(0, rows.numel(), chunk):
         r, c = rows[start : start + chunk], cols[start : start + chunk]
-        windows = reference_windows(reference, r, c, offsets, spatial_weights, inverse_k, cfg.sigma_colour)
+        windows = dense.reference_windows(
+            reference, r, c, offsets, spatial_weights, inverse_k, cfg.sigma_colour
+        )
         rays, centre_rays = windows.rays, windows.centre_rays
         weights, weighted_ref, ref_norm = windows.weights, windows.weighted_ref, windows.ref_norm
         normals = normals_camera[r, c].to(dtype)
@@ -312,7 +302,7 @@ def refine_slanted(
         projected_rays = torch.einsum("sij,pqj->spqi", warp, rays)  # (S, P, Q, 3)
         base_inverse = 1.0 / depth[r, c].to(dtype)
         inverse = base_inverse[None] + steps[:, None] * inverse_step  # (K, P)
-        ncc = slanted_window_ncc(
+        ncc = dense.slanted_window_ncc(
             weights,
             weighted_ref,
             ref_norm,
@@ -371,7 +361,7 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     """
     from sparsecraft.mvs.normals import normals_from_depth, smooth_depth
 
-    views = stereo_views(scene, cfg, cfg.num_sources)
+    views = dense.stereo_views(scene, cfg, cfg.num_sources)
     device, gray, masks, sources = views.device, views.gray, views.masks, views.sources
     intrinsics, scene_to_camera = views.intrinsics, views.scene_to_camera
     camera_to_scene = views.camera_to_scene
@@ -384,19 +374,21 @@ def sweep_all_views(scene: Scene, cfg: PlaneSweepConfig) -> dict:
     sweep_gray = (
         F.interpolate(gray[:, None], size=(sweep_h, sweep_w), mode="area")[:, 0] if factor > 1 else gray
     )
-    sweep_k = resized_intrinsics(intrinsics, (sweep_h, sweep_w), (height, width))
+    sweep_k = dense.resized_intrinsics(intrinsics, (sweep_h, sweep_w), (height, width))
     iterations = cfg.refine_iterations + (math.ceil(math.log2(factor)) if factor > 1 else 0)
-    texture = window_std(gray, cfg.window)
+    texture = dense.window_std(gray, cfg.window)
     depths, scores, valids, counts = [], [], [], []
     timings = {"sweep_seconds": 0.0, "refine_seconds": 0.0}
     for ref in range(num_views):
         started = time.perf_counter()
-        near, far, hit = sphere_depth_range(intrinsics[ref], scene_to_camera[ref], height, width, cfg.radius)
+        near, far, hit = dense.sphere_depth_range(
+            intrinsics[ref], scene_to_camera[ref], height, width, cfg.radius
+        )
         candidate = hit if masks is None else hit & masks[ref]
         src = sources[ref]
         ref_to_src = scene_to_camera[src] @ camera_to_scene[ref]
         if factor > 1:
-            near_s, far_s, hit_s = sphere_depth_range(
+            near_s, far_s, hit_s = dense.sphere_depth_range(
                 sweep_k[ref], scene_to_camera[ref], sweep_h, sweep_w, cfg.radius
             )
             if masks is not None:
@@ -492,6 +484,6 @@ def _run_planesweep(scene: Scene, cfg: PlaneSweepConfig) -> dict:
         normals_ok.append(ok)
     normals_seconds = time.perf_counter() - fusion_started
     info = {"num_depths": sweep["num_depths"], "sources": views.sources, **sweep["timings"]}
-    result = fused_cloud(views, depth, valid, torch.stack(normals), torch.stack(normals_ok), cfg, info)
+    result = dense.fused_cloud(views, depth, valid, torch.stack(normals), torch.stack(normals_ok), cfg, info)
     result["info"]["fusion_seconds"] += round(normals_seconds, 3)
     return result
