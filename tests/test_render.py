@@ -26,6 +26,7 @@ from sparsecraft.render import (
     sdf_occupancy,
     transmittance_weights,
 )
+from sparsecraft.render.marching import coarse_group_steps
 from sparsecraft.render.rays import RayBundle, RaySamples
 
 SPHERE_RADIUS = 0.5
@@ -202,6 +203,46 @@ def test_march_rays_chunks_and_grid_filter_match_brute_force():
     assert 0 < keep.sum() < len(dense)
     assert torch.equal(whole.ray_indices, dense.ray_indices[keep])
     assert torch.equal(whole.t_starts, dense.t_starts[keep])
+
+
+@pytest.mark.parametrize("stratified", [False, True])
+def test_grouped_grid_lookups_keep_exactly_the_occupied_steps(stratified):
+    """Isolated occupied cells (the case a coarse test could miss), rays of several lengths and
+    directions not of unit length: the samples are those of a lookup per step."""
+    origins, directions = random_rays(400, seed=5)
+    directions[::3] *= 1.7
+    t_near, t_far, _ = ray_aabb_intersect(origins, directions, radius=1.0)
+    grid = OccupancyGrid(radius=1.0, resolution=32)
+    grid.binary.copy_(torch.rand(32, 32, 32, generator=torch.Generator().manual_seed(1)) > 0.98)
+    step = 0.004
+    assert coarse_group_steps(grid.cell_size, step, directions) >= 4
+    options = dict(stratified=stratified, max_samples_per_ray=700)
+    dense = march_rays(
+        origins, directions, t_near, t_far, step, generator=torch.Generator().manual_seed(2), **options
+    )
+    kept = march_rays(
+        origins, directions, t_near, t_far, step, occupancy_grid=grid,
+        generator=torch.Generator().manual_seed(2), **options,
+    )  # fmt: skip
+    occupied = grid.query(dense.positions(RayBundle(origins, directions)))
+    assert 100 < int(occupied.sum()) < len(dense) // 10
+    assert torch.equal(kept.ray_indices, dense.ray_indices[occupied])
+    assert torch.equal(kept.t_starts, dense.t_starts[occupied])
+    assert torch.equal(kept.t_ends, dense.t_ends[occupied])
+
+
+def test_the_dilated_grid_follows_changes_of_the_binary_grid():
+    grid = OccupancyGrid(radius=1.0, resolution=8)
+    grid.binary.zero_()
+    assert not grid.dilated_binary().any()
+    grid.binary[3, 4, 5] = True
+    dilated = grid.dilated_binary()
+    assert int(dilated.sum()) == 27 and bool(dilated[2:5, 3:6, 4:7].all())
+    # A point just outside the cube counts as in its nearest (border) cell.
+    grid.binary.zero_()
+    grid.binary[7, 0, 0] = True
+    assert grid.query_dilated(torch.tensor([[1.05, -1.02, -0.9]])).item()
+    assert not grid.query(torch.tensor([[1.05, -1.02, -0.9]])).item()
 
 
 def test_march_rays_caps_samples_per_ray():
@@ -698,6 +739,29 @@ def test_early_termination_changes_pixels_by_at_most_the_threshold(wave_steps):
     assert terminated.num_samples_foreground < 0.6 * full.num_samples_foreground
 
 
+def _direction_background(points: torch.Tensor, directions: torch.Tensor):
+    """A background field whose colour varies with the direction (so skipping it would show)."""
+    return torch.full((points.shape[0],), 0.4), 0.5 + 0.5 * directions
+
+
+def test_evaluation_marches_the_background_only_behind_rays_the_foreground_leaves_visible():
+    options = dict(background_fn=_direction_background, background_samples=16)
+    full = render_sphere_in_grid(**options)
+    terminated = render_sphere_in_grid(termination_threshold=1e-4, **options)
+    # The foreground's dropped samples and the skipped background each change a pixel by < 1e-4.
+    assert (terminated.rgb - full.rgb).abs().max() <= 2e-4 + 1e-6
+    seen = (1.0 - terminated.opacity) > 1e-4
+    assert 0 < int(seen.sum()) < seen.numel()
+    assert terminated.num_samples_background == 16 * int(seen.sum()) < full.num_samples_background
+    torch.testing.assert_close(terminated.rgb_background[seen], full.rgb_background[seen])
+    torch.testing.assert_close(terminated.opacity_background[seen], full.opacity_background[seen])
+    assert (terminated.opacity_background[~seen] == 0).all()
+    # Threshold 0 (no early termination) skips it only behind exactly opaque rays: the same pixels.
+    exact = render_sphere_in_grid(termination_threshold=0.0, **options)
+    assert exact.num_samples_background == 16 * int((exact.opacity < 1).sum())
+    torch.testing.assert_close(exact.rgb, full.rgb, rtol=1e-5, atol=1e-5)
+
+
 def test_short_waves_shade_fewer_samples_behind_the_surface_for_the_same_pixels():
     long_waves = render_sphere_in_grid(termination_threshold=1e-4, wave_steps=64)
     short_waves = render_sphere_in_grid(termination_threshold=1e-4, wave_steps=4)
@@ -758,9 +822,13 @@ def test_evaluation_renders_march_at_their_own_density_and_training_keeps_its_ow
         _sphere_model(0)
 
 
-def test_a_wave_of_no_samples_is_refused_by_name():
+def test_a_wave_or_a_field_call_of_no_samples_is_refused_by_name():
     from sparsecraft.model import SparseCraftModel
 
+    with pytest.raises(ConfigError, match="model.eval_max_samples"):
+        SparseCraftModel(
+            _SphereField(), _ConstantRadiance(), OccupancyGrid(radius=1.0, resolution=8), eval_max_samples=0
+        )
     with pytest.raises(ConfigError, match="model.eval_wave_samples"):
         SparseCraftModel(
             _SphereField(), _ConstantRadiance(), OccupancyGrid(radius=1.0, resolution=8), eval_wave_samples=0

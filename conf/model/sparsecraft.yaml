@@ -10,8 +10,10 @@ background_far: 10.0
 variance_init: 0.3
 # Evaluation renders: rays marched at once, and the most samples one call of the fields shades (7 SDF
 # points each with finite differences): the second bounds the memory, whatever the samples per ray.
+# null: 16,384 on a CPU (the activations stay in cache: 1.5x faster views than at 262,144), 262,144
+# on a GPU.
 eval_chunk: 8192
-eval_max_samples: 262144
+eval_max_samples: null
 # Evaluation renders (validation, test views) stop a ray once its transmittance is below this: a pixel
 # changes by at most this much, the samples behind the surface are never shaded. null: shade all.
 eval_termination: 1.0e-4

@@ -36,6 +36,19 @@ def marching_step(radius: float, samples_per_ray: int) -> float:
     return math.sqrt(3.0) * 2.0 * radius / samples_per_ray
 
 
+# Samples one call of the fields gets in evaluation renders when model.eval_max_samples is null. On a CPU
+# a call of 16,384 keeps its activations in cache: side by side, the official network's 400x300 view
+# took 10-12 s against 16-20 s at 262,144 (the preset's 3.6-4.5 s against 4.8-5.0); a GPU wants
+# large calls.
+CPU_EVAL_SAMPLES_PER_CALL = 1 << 14
+GPU_EVAL_SAMPLES_PER_CALL = 1 << 18
+
+
+def eval_samples_per_call(device: torch.device) -> int:
+    """The default bound on the samples of one evaluation call of the fields on ``device``."""
+    return CPU_EVAL_SAMPLES_PER_CALL if device.type == "cpu" else GPU_EVAL_SAMPLES_PER_CALL
+
+
 class SparseCraftModel(nn.Module):
     """SDF field + radiance field (+ optional background field) rendered by occupancy-grid marching.
 
@@ -61,7 +74,7 @@ class SparseCraftModel(nn.Module):
         eval_chunk: int = 8192,
         occupancy_skips_interior: bool = True,
         eval_termination: float | None = 1e-4,
-        eval_max_samples: int = 1 << 18,
+        eval_max_samples: int | None = None,
         eval_num_samples_per_ray: int | None = None,
         eval_wave_samples: int = 4,
     ) -> None:
@@ -87,6 +100,8 @@ class SparseCraftModel(nn.Module):
         self.background_far = background_far
         self.eval_chunk = eval_chunk
         self.eval_termination = eval_termination
+        if eval_max_samples is not None and eval_max_samples < 1:
+            raise ConfigError(f"model.eval_max_samples must be >= 1 or null, got {eval_max_samples}")
         self.eval_max_samples = eval_max_samples
         # Early termination is checked between waves of this many samples per ray: the samples of a wave
         # that lie behind the surface are shaded all the same. With waves of 64 about half of all shaded
@@ -218,7 +233,7 @@ class SparseCraftModel(nn.Module):
             # Threshold 0 (no early termination) still shades in waves: max_shaded_samples bounds the
             # memory of every call of the fields, whatever the rays' sample counts.
             termination_threshold=self.eval_termination or 0.0,
-            max_shaded_samples=self.eval_max_samples,
+            max_shaded_samples=self.eval_max_samples or eval_samples_per_call(origins.device),
             wave_steps=self.eval_wave_samples,
             between_chunks=between_chunks,
             **kwargs,

@@ -104,19 +104,23 @@ def march_rays(
         bounds = sorted({0, n_rays, *inner_bounds})
         cumulative_host = [0, *cumulative[[b - 1 for b in bounds[1:]]].tolist()]
 
+    # Steps per coarse segment: a coarse test of the dilated grid stands for up to that many steps.
+    group = (
+        1 if occupancy_grid is None else coarse_group_steps(occupancy_grid.cell_size, step_size, directions)
+    )
     indices_parts, starts_parts, ends_parts = [], [], []
     for chunk_id, (begin, end) in enumerate(zip(bounds[:-1], bounds[1:])):
         n_candidates = cumulative_host[chunk_id + 1] - cumulative_host[chunk_id]
         if n_candidates == 0:
             continue
-        chunk_counts = counts[begin:end]
-        ray_ids = torch.repeat_interleave(
-            torch.arange(begin, end, device=device), chunk_counts, output_size=n_candidates
-        )
-        segment_starts = torch.repeat_interleave(
-            chunk_counts.cumsum(0) - chunk_counts, chunk_counts, output_size=n_candidates
-        )
-        step_index = (torch.arange(n_candidates, device=device) - segment_starts).to(dtype)
+        chunk_rays = torch.arange(begin, end, device=device)
+        if group > 1:
+            ray_ids, step_index = steps_in_occupied_groups(
+                origins, directions, t_first, counts, chunk_rays, step_size, group, occupancy_grid
+            )
+        else:
+            ray_ids, step_index = ray_steps(chunk_rays, counts[begin:end], n_candidates)
+        step_index = step_index.to(dtype)
         t_starts = t_first[ray_ids] + step_index * step_size
         t_ends = torch.minimum(t_starts + step_size, t_far[ray_ids])
         if occupancy_grid is not None:
@@ -136,6 +140,57 @@ def march_rays(
         t_ends=torch.cat(ends_parts),
         n_rays=n_rays,
     )
+
+
+def ray_steps(
+    rays: torch.Tensor, counts: torch.Tensor, total: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every (ray, step) pair of rays (n,) with counts (n,) steps each, in order: ray ids (total,) and
+    step indices 0..count-1 (total,). ``total`` = counts.sum(), when known (saves a host sync)."""
+    ray_ids = torch.repeat_interleave(rays, counts, output_size=total)
+    first_of_ray = torch.repeat_interleave(counts.cumsum(0) - counts, counts, output_size=total)
+    return ray_ids, torch.arange(ray_ids.shape[0], device=rays.device) - first_of_ray
+
+
+def coarse_group_steps(cell_size: float, step_size: float, directions: torch.Tensor) -> int:
+    """The most steps K whose span, K * step * |direction|, is at most two cells: every point of such a
+    span lies within one cell per axis of its midpoint, so the midpoint's cell or one of its 26
+    neighbours holds each of the span's samples."""
+    if directions.numel() == 0:
+        return 1
+    longest = float(directions.norm(dim=-1).max())
+    if not math.isfinite(longest) or longest <= 0:
+        return 1
+    return max(1, int(2.0 * cell_size * (1.0 - 1e-6) / (step_size * longest)))
+
+
+def steps_in_occupied_groups(
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    t_first: torch.Tensor,
+    counts: torch.Tensor,
+    rays: torch.Tensor,
+    step_size: float,
+    group: int,
+    occupancy_grid: OccupancyGrid,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (ray, step) pairs of ``rays`` (n,) that lie in groups of ``group`` consecutive steps whose
+    midpoint is in an occupied cell of the grid dilated by one cell: a superset of the steps whose own
+    midpoint is occupied (``coarse_group_steps`` gives the group size), found with one grid lookup per
+    group instead of per step. Same layout as ``ray_steps``."""
+    ray_counts = counts[rays]
+    group_counts = torch.div(ray_counts + group - 1, group, rounding_mode="floor")
+    group_ray, group_index = ray_steps(rays, group_counts)
+    first_step = group_index * group
+    middle = t_first[group_ray] + (first_step.to(t_first.dtype) + 0.5 * group) * step_size
+    near_occupied = occupancy_grid.query_dilated(origins[group_ray] + directions[group_ray] * middle[:, None])
+    kept = torch.nonzero(near_occupied).squeeze(1)
+    group_ray, first_step = group_ray[kept], first_step[kept]
+    steps_per_group = torch.minimum(counts[group_ray] - first_step, torch.full_like(first_step, group))
+    ray_ids = torch.repeat_interleave(group_ray, steps_per_group)
+    first_of_group = torch.repeat_interleave(steps_per_group.cumsum(0) - steps_per_group, steps_per_group)
+    within = torch.arange(ray_ids.shape[0], device=rays.device) - first_of_group
+    return ray_ids, torch.repeat_interleave(first_step, steps_per_group) + within
 
 
 def march_background(

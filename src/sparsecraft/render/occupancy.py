@@ -39,6 +39,12 @@ def is_warmup(step: int, warmup_steps: int = 256) -> bool:
     return step < warmup_steps
 
 
+def dilate_cells(binary: torch.Tensor) -> torch.Tensor:
+    """(N, N, N) bool -> (N, N, N) bool: a cell is set when it or one of its 26 neighbours is."""
+    grid = binary.to(torch.float32)[None, None]
+    return torch.nn.functional.max_pool3d(grid, 3, stride=1, padding=1)[0, 0] > 0
+
+
 class OccupancyGrid(nn.Module):
     """Binary occupancy of the cube [-radius, radius]^3 for sample skipping.
 
@@ -107,6 +113,23 @@ class OccupancyGrid(nn.Module):
         """(P,) bool: the point lies in an occupied cell. points: (P, 3); outside the cube -> False."""
         indices, inside = self.cell_indices(points)
         return self.binary.view(-1)[indices] & inside
+
+    def query_dilated(self, points: torch.Tensor) -> torch.Tensor:
+        """(P,) bool: the point's cell or one of its 26 neighbours is occupied; points outside the cube
+        count as in the nearest cell (clamping moves a point towards every point of the cube, so a
+        sample within a cell per axis of it stays within a cell of the clamped point)."""
+        indices, _ = self.cell_indices(points)
+        return self.dilated_binary().view(-1)[indices]
+
+    def dilated_binary(self) -> torch.Tensor:
+        """The binary grid dilated by one cell (3x3x3), recomputed when ``binary`` has changed."""
+        if self.binary.is_inference():  # no version counter to tell a change by
+            return dilate_cells(self.binary)
+        key = (self.binary.data_ptr(), self.binary._version, self.binary.device)
+        if getattr(self, "_dilated_key", None) != key:
+            self._dilated = dilate_cells(self.binary)
+            self._dilated_key = key
+        return self._dilated
 
     def occupied_fraction(self) -> float:
         """Fraction of occupied cells in [0, 1]."""

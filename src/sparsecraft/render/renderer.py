@@ -119,7 +119,10 @@ def render_rays(
     ``wave_steps`` samples per ray and stop a ray once its transmittance is below the threshold, so the
     samples behind a surface are never evaluated. A pixel then differs from the full render by at most
     the threshold (times its colour); the per-sample outputs are left out and num_samples_foreground
-    counts the samples evaluated. 0 terminates no ray early (the full render, shaded in waves).
+    counts the samples evaluated. 0 terminates no ray early (the full render, shaded in waves). With a
+    threshold the background is marched only behind rays whose foreground transmittance is above it
+    (the others: rgb_background is the fill, opacity_background 0), so a pixel differs from the full
+    render by at most twice the threshold.
     ``max_shaded_samples`` (with a threshold): the most samples one call of the fields gets, which
     bounds the evaluation's memory whatever the rays' sample counts.
 
@@ -183,16 +186,21 @@ def render_rays(
     n_bg = 0
     if background_fn is not None and n_rays > 0:
         t_start = torch.where(hit, t_far, torch.full_like(t_far, background_near))
-        bg_samples = march_background(
-            origins, directions, t_start, background_far, background_samples, stratified, generator
+        # Evaluation: behind a foreground whose transmittance is below the threshold the background
+        # changes the pixel by less than the threshold, as a terminated ray's dropped samples do.
+        seen = None if termination_threshold is None else (1.0 - opacity) > termination_threshold
+        rgb_background, opacity_background, n_bg = render_background(
+            bundle,
+            t_start,
+            background_fn,
+            fill,
+            background_samples,
+            background_far,
+            stratified,
+            generator,
+            rays=seen,
+            max_samples=None if termination_threshold is None else max_shaded_samples,
         )
-        n_bg = len(bg_samples)
-        density, bg_rgb = background_fn(bg_samples.positions(bundle), bg_samples.directions(bundle))
-        bg_alpha = density_alpha(density.reshape(-1), bg_samples.deltas)
-        bg_weights, _ = transmittance_weights(bg_alpha, bg_samples.ray_indices, n_rays)
-        opacity_background = accumulate_along_rays(bg_weights, None, bg_samples.ray_indices, n_rays)[:, 0]
-        rgb_background = accumulate_along_rays(bg_weights, bg_rgb, bg_samples.ray_indices, n_rays)
-        rgb_background = rgb_background + fill * (1.0 - opacity_background[:, None])
     else:
         opacity_background = torch.zeros(n_rays, device=device, dtype=dtype)
         rgb_background = fill.expand(n_rays, 3)
@@ -215,6 +223,59 @@ def render_rays(
         sample_colours=sample_colours,
         extra_geometry=extra_geometry,
     )
+
+
+def render_background(
+    bundle: RayBundle,
+    t_start: torch.Tensor,
+    background_fn: BackgroundFn,
+    fill: torch.Tensor,
+    num_samples: int,
+    far: float,
+    stratified: bool,
+    generator: torch.Generator | None,
+    rays: torch.Tensor | None = None,
+    max_samples: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """C_bg = sum w_bg c_bg + fill (1 - O_bg) of R rays whose background starts at t_start (R,).
+
+    rays: (R,) bool, the rays to march (None: all); the others get the fill and O_bg = 0 without a
+    field call. max_samples: the most samples one call of ``background_fn`` gets (None: all at once).
+    Returns rgb (R, 3), opacity (R,) and the number of samples shaded.
+    """
+    n_rays = t_start.shape[0]
+    if rays is not None:
+        selected = torch.nonzero(rays).squeeze(1)
+        part = RayBundle(bundle.origins[selected], bundle.directions[selected])
+        rgb_part, opacity_part, n_samples = render_background(
+            part, t_start[selected], background_fn, fill, num_samples, far, stratified, generator,
+            max_samples=max_samples,
+        )  # fmt: skip
+        rgb = fill.expand(n_rays, 3).clone()
+        rgb[selected] = rgb_part
+        opacity = t_start.new_zeros(n_rays)
+        opacity[selected] = opacity_part
+        return rgb, opacity, n_samples
+    if n_rays == 0:
+        return fill.expand(0, 3), t_start.new_zeros(0), 0
+    samples = march_background(
+        bundle.origins, bundle.directions, t_start, far, num_samples, stratified, generator
+    )
+    positions, directions = samples.positions(bundle), samples.directions(bundle)
+    if max_samples is None or len(samples) <= max_samples:
+        density, sample_rgb = background_fn(positions, directions)
+    else:
+        parts = [
+            background_fn(positions[begin : begin + max_samples], directions[begin : begin + max_samples])
+            for begin in range(0, len(samples), max_samples)
+        ]
+        density = torch.cat([part[0].reshape(-1) for part in parts])
+        sample_rgb = torch.cat([part[1] for part in parts])
+    alpha = density_alpha(density.reshape(-1), samples.deltas)
+    weights, _ = transmittance_weights(alpha, samples.ray_indices, n_rays)
+    opacity = accumulate_along_rays(weights, None, samples.ray_indices, n_rays)[:, 0]
+    rgb = accumulate_along_rays(weights, sample_rgb, samples.ray_indices, n_rays)
+    return rgb + fill * (1.0 - opacity[:, None]), opacity, len(samples)
 
 
 @dataclass(frozen=True)
