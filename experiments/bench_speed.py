@@ -1,7 +1,7 @@
 """Speed benchmark (issue 14): every figure next to its baseline, measured in the same run.
 
     python experiments/bench_speed.py            # everything (about 22 minutes on 2 idle cores)
-    python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval
+    python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval | view
     python experiments/bench_speed.py preset     # the two preset=cpu runs on dtu_scan24 (~27 minutes)
 
 Sections:
@@ -17,6 +17,10 @@ Sections:
 - eval: with the demo run's checkpoint: one 400x300 test view (every ray shaded, chunks of 2048, as
   before; and with early termination, chunks of 8192) and mesh export (the old two full passes at
   256^3; the culled passes at 256^3 and 512^3);
+- view: the official DTU network at a trained sharpness (its sphere init with inv_s set to what
+  training learns, and the occupancy grid estimated from it): one 400x300 view of the built-in scene,
+  where the train section's view is the worst case of a network after a few steps; the commit before
+  the evaluation's last changes against today, side by side;
 - preset (not in the default set, ~27 minutes): ``+experiment=dtu_3view preset=cpu`` and
   ``+experiment=dtu_nvs_3view preset=cpu`` on ``../shared/data/dtu_scan24``, cues computed in the run.
 
@@ -192,21 +196,106 @@ def bench_train() -> list[dict]:
     return rows
 
 
+# The sharpness inv_s that training learns: 613 in the dtu_scan24 25,22,28 preset=cpu run at its last
+# step (seed 42, 2026-12-18); the rows around it show how the view's time depends on it.
+TRAINED_SHARPNESS = (300.0, 613.0, 1200.0)
+# The last commit before the evaluation's grouped grid lookups, background behind visible rays only and
+# cache-sized field calls: the view section's baseline.
+VIEW_BASELINE_COMMIT = "11132db"
+
+# Run in a subprocess on a source tree (PYTHONPATH), so that both trees execute the same measurement.
+VIEW_SCRIPT = """
+import json, math, sys, time
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from sparsecraft.config import CONFIG_DIR
+from sparsecraft.scene.cameras import image_rays
+
+torch.set_num_threads(int(sys.argv[1]))
+with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+    overrides = ["data.scene_loader.width=400", "data.scene_loader.height=300", "mvs=none"]
+    cfg = compose("config", overrides=overrides)
+cfg.paths.output_dir = sys.argv[2]
+datamodule = instantiate(cfg.data, cues=None)
+datamodule.setup("test")
+scene = datamodule.test_scene
+origins, directions = image_rays(scene.intrinsics[0], scene.scene_to_camera[0], 300, 400)
+seconds = {}
+for sharpness in json.loads(sys.argv[3]):
+    torch.manual_seed(0)
+    model = instantiate(cfg.model).eval()
+    levels = model.sdf_field.encoding.n_levels
+    model.set_progress(levels, None, model.sdf_field.progressive_fd_eps(levels))
+    with torch.no_grad():
+        model.variance.fill_(math.log(sharpness) / 10.0)
+        for _ in range(4):
+            model.update_occupancy(warmup=True, generator=torch.Generator().manual_seed(0))
+    started = time.perf_counter()
+    model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
+    seconds[sharpness] = [time.perf_counter() - started, model.occupancy_grid.occupied_fraction()]
+print("VIEW_RESULT " + json.dumps(seconds))
+"""
+
+
+def commit_tree(commit: str) -> Path:
+    """A worktree of ``commit`` under outputs/ (created once), run with this venv."""
+    tree = RUNS / f"tree_{commit}"
+    if not (tree / "src" / "sparsecraft").is_dir():
+        tree.parent.mkdir(parents=True, exist_ok=True)
+        # A worktree whose folder was deleted stays registered until pruned, and would block the add.
+        subprocess.run(["git", "worktree", "prune"], cwd=ROOT, check=True)
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), commit], cwd=ROOT, check=True)
+    return tree
+
+
+def view_seconds(tree: Path) -> dict[float, list[float]]:
+    """{sharpness: [seconds, occupied fraction]} of VIEW_SCRIPT run on the sources of ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
+    command = [
+        sys.executable,
+        "-c",
+        VIEW_SCRIPT,
+        str(THREADS),
+        str(RUNS / "view"),
+        json.dumps(TRAINED_SHARPNESS),
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
+    lines = [line for line in result.stdout.splitlines() if line.startswith("VIEW_RESULT ")]
+    if result.returncode != 0 or not lines:
+        raise RuntimeError(f"view measurement on {tree} failed:\n{result.stderr[-3000:]}")
+    return {float(key): value for key, value in json.loads(lines[-1][len("VIEW_RESULT ") :]).items()}
+
+
+def bench_view() -> list[dict]:
+    """The official network's 400x300 view at trained sharpnesses, VIEW_BASELINE_COMMIT against this
+    tree side by side: its sphere init (a round object filling ~40% of the view) with inv_s set, and
+    the occupancy grid estimated from that SDF as the warm-up does, so that the samples shaded are
+    those of a converged surface, not of the blurry start the train section renders."""
+    before = view_seconds(commit_tree(VIEW_BASELINE_COMMIT))
+    now = view_seconds(ROOT)
+    rows = []
+    for sharpness in TRAINED_SHARPNESS:
+        rows.append(
+            {
+                "case": f"official DTU network, sphere init, inv_s {sharpness:g}",
+                "occupied_fraction": round(now[sharpness][1], 4),
+                f"commit_{VIEW_BASELINE_COMMIT}_s": round(before[sharpness][0], 1),
+                "now_s": round(now[sharpness][0], 1),
+                "speed_up": round(before[sharpness][0] / now[sharpness][0], 2),
+            }
+        )
+        print(f"view {rows[-1]}", flush=True)
+    return rows
+
+
 # The last commit before issue 14's work: its demo is the "today" of the issue's speed targets.
 BASELINE_COMMIT = "e7e2777"
 
 
 def baseline_tree() -> Path:
     """A worktree of BASELINE_COMMIT under outputs/ (created once), run with this venv."""
-    tree = RUNS / f"tree_{BASELINE_COMMIT}"
-    if not (tree / "src" / "sparsecraft").is_dir():
-        tree.parent.mkdir(parents=True, exist_ok=True)
-        # A worktree whose folder was deleted stays registered until pruned, and would block the add.
-        subprocess.run(["git", "worktree", "prune"], cwd=ROOT, check=True)
-        subprocess.run(
-            ["git", "worktree", "add", "--detach", str(tree), BASELINE_COMMIT], cwd=ROOT, check=True
-        )
-    return tree
+    return commit_tree(BASELINE_COMMIT)
 
 
 def run_demo(label: str, extra: list[str], tree: Path = ROOT) -> dict:
@@ -410,11 +499,12 @@ def table(rows: list[dict], columns: list[str]) -> str:
 
 
 def main(argv: list[str]) -> int:
-    sections = argv or ["encoder", "train", "demo", "eval"]
-    unknown = set(sections) - {"encoder", "train", "demo", "eval", "preset"}
+    sections = argv or ["encoder", "train", "demo", "eval", "view"]
+    unknown = set(sections) - {"encoder", "train", "demo", "eval", "view", "preset"}
     if unknown:
         print(
-            f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval | preset", file=sys.stderr
+            f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval | view | preset",
+            file=sys.stderr,
         )
         return 2
     torch.set_num_threads(THREADS)
@@ -433,6 +523,8 @@ def main(argv: list[str]) -> int:
         results["train"] = bench_train()
     if "demo" in sections:
         results["demo"] = bench_demo()
+    if "view" in sections:
+        results["view"] = bench_view()
     if "preset" in sections:
         results["preset"] = bench_preset()
     if "eval" in sections:
@@ -482,6 +574,10 @@ def main(argv: list[str]) -> int:
     if "eval" in results:
         parts += ["", "## Evaluation", ""]
         parts.append(table(results["eval"], ["what", "before_s", "now_s", "speed_up", "note"]))
+    if "view" in results:
+        parts += ["", "## A 400x300 view of the official network at a trained sharpness", ""]
+        columns = ["case", "occupied_fraction", f"commit_{VIEW_BASELINE_COMMIT}_s", "now_s", "speed_up"]
+        parts.append(table(results["view"], columns))
     markdown = "\n".join(parts) + "\n"
     previous = (RESULTS / "speed.md").read_text() if (RESULTS / "speed.md").exists() else ""
     # The Memory section is memory_estimate.py's: kept as it is.
