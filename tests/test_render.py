@@ -193,12 +193,14 @@ def test_march_rays_chunks_and_grid_filter_match_brute_force():
     dense = march_rays(origins, directions, t_near, t_far, step)
     for occupancy in (None, grid):
         whole = march_rays(origins, directions, t_near, t_far, step, occupancy_grid=occupancy)
-        chunked = march_rays(
-            origins, directions, t_near, t_far, step, occupancy_grid=occupancy, chunk_samples=37
-        )
-        assert torch.equal(whole.ray_indices, chunked.ray_indices)
-        assert torch.equal(whole.t_starts, chunked.t_starts)
-        assert torch.equal(whole.t_ends, chunked.t_ends)
+        for grouped in (False, True):
+            chunked = march_rays(
+                origins, directions, t_near, t_far, step, occupancy_grid=occupancy, chunk_samples=37,
+                group_lookups=grouped,
+            )  # fmt: skip
+            assert torch.equal(whole.ray_indices, chunked.ray_indices)
+            assert torch.equal(whole.t_starts, chunked.t_starts)
+            assert torch.equal(whole.t_ends, chunked.t_ends)
     keep = grid.query(dense.positions(RayBundle(origins, directions)))
     assert 0 < keep.sum() < len(dense)
     assert torch.equal(whole.ray_indices, dense.ray_indices[keep])
@@ -222,7 +224,7 @@ def test_grouped_grid_lookups_keep_exactly_the_occupied_steps(stratified):
     )
     kept = march_rays(
         origins, directions, t_near, t_far, step, occupancy_grid=grid,
-        generator=torch.Generator().manual_seed(2), **options,
+        generator=torch.Generator().manual_seed(2), group_lookups=True, **options,
     )  # fmt: skip
     occupied = grid.query(dense.positions(RayBundle(origins, directions)))
     assert 100 < int(occupied.sum()) < len(dense) // 10

@@ -63,6 +63,7 @@ def march_rays(
     generator: torch.Generator | None = None,
     max_samples_per_ray: int | None = None,
     chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
+    group_lookups: bool = False,
 ) -> RaySamples:
     """Constant-step samples [t_near + o + i*step, t_near + o + (i+1)*step] inside [t_near, t_far].
 
@@ -71,7 +72,11 @@ def march_rays(
     against round-off). With a grid, a sample is kept only if its midpoint lies in an occupied cell.
     ``max_samples_per_ray`` caps the candidate steps of a ray (the nearest are kept). Candidates are
     built for groups of rays of about ``chunk_samples`` samples, so memory scales with the kept samples,
-    not with R * max_steps. Returns RaySamples sorted by ray.
+    not with R * max_steps. ``group_lookups``: look the grid up once per group of steps spanning at
+    most two cells (its dilation by a cell), then only the steps of the groups kept, which gives the
+    same samples with far fewer lookups where the grid is sparse (evaluation renders: 23.8 -> 10.0 s
+    a view of the official network with the changes that came with it), at the cost of host syncs
+    on CUDA. Returns RaySamples sorted by ray.
     """
     if step_size <= 0:
         raise ConfigError(f"render step size must be > 0, got {step_size}")
@@ -105,9 +110,9 @@ def march_rays(
         cumulative_host = [0, *cumulative[[b - 1 for b in bounds[1:]]].tolist()]
 
     # Steps per coarse segment: a coarse test of the dilated grid stands for up to that many steps.
-    group = (
-        1 if occupancy_grid is None else coarse_group_steps(occupancy_grid.cell_size, step_size, directions)
-    )
+    group = 1
+    if group_lookups and occupancy_grid is not None:
+        group = coarse_group_steps(occupancy_grid.cell_size, step_size, directions)
     indices_parts, starts_parts, ends_parts = [], [], []
     for chunk_id, (begin, end) in enumerate(zip(bounds[:-1], bounds[1:])):
         n_candidates = cumulative_host[chunk_id + 1] - cumulative_host[chunk_id]

@@ -150,6 +150,8 @@ def render_rays(
         stratified=stratified,
         generator=generator,
         max_samples_per_ray=max_samples_per_ray,
+        # Evaluation only: grouping adds host syncs, and a training batch's march costs little.
+        group_lookups=termination_threshold is not None,
     )
     n_fg = len(samples)
     ray_indices = samples.ray_indices
