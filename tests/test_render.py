@@ -758,6 +758,10 @@ def test_evaluation_marches_the_background_only_behind_rays_the_foreground_leave
     torch.testing.assert_close(terminated.rgb_background[seen], full.rgb_background[seen])
     torch.testing.assert_close(terminated.opacity_background[seen], full.opacity_background[seen])
     assert (terminated.opacity_background[~seen] == 0).all()
+    # Field calls of at most 50 samples (the background's too) give the same pixels.
+    small_calls = render_sphere_in_grid(termination_threshold=1e-4, max_shaded_samples=50, **options)
+    torch.testing.assert_close(small_calls.rgb, terminated.rgb, rtol=1e-5, atol=1e-6)
+    assert small_calls.num_samples_background == terminated.num_samples_background
     # Threshold 0 (no early termination) skips it only behind exactly opaque rays: the same pixels.
     exact = render_sphere_in_grid(termination_threshold=0.0, **options)
     assert exact.num_samples_background == 16 * int((exact.opacity < 1).sum())
