@@ -22,6 +22,7 @@ from sparsecraft.fields import (
     trunc_exp,
 )
 from sparsecraft.fields.mlp import fibonacci_directions
+from sparsecraft.fields.sh import SH_NORMALISATION
 
 SMALL_GRID = dict(n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4,
                   finest_resolution=32)  # fmt: skip
@@ -319,6 +320,35 @@ def test_spherical_harmonics_are_orthonormal():
     c1 = math.sqrt(3 / (4 * math.pi))
     expected = torch.tensor([0.0, 0.8 * c1, -0.6 * c1], dtype=torch.float64)
     torch.testing.assert_close(spherical_harmonics(d, 2)[0, 1:], expected)
+
+
+def test_sh_normalisation_literals_are_their_closed_forms_to_the_bit():
+    pi = math.pi
+    closed_forms = (
+        (0.5 * math.sqrt(1.0 / pi),),
+        (math.sqrt(3.0 / (4.0 * pi)),),
+        (0.5 * math.sqrt(15.0 / pi), 0.25 * math.sqrt(5.0 / pi), 0.25 * math.sqrt(15.0 / pi)),
+        (
+            0.25 * math.sqrt(35.0 / (2.0 * pi)),
+            0.5 * math.sqrt(105.0 / pi),
+            0.25 * math.sqrt(21.0 / (2.0 * pi)),
+            0.25 * math.sqrt(7.0 / pi),
+            0.25 * math.sqrt(105.0 / pi),
+        ),
+        (
+            0.75 * math.sqrt(35.0 / pi),
+            0.75 * math.sqrt(35.0 / (2.0 * pi)),
+            0.75 * math.sqrt(5.0 / pi),
+            0.75 * math.sqrt(5.0 / (2.0 * pi)),
+            (3.0 / 16.0) * math.sqrt(1.0 / pi),
+            (3.0 / 8.0) * math.sqrt(5.0 / pi),
+            (3.0 / 16.0) * math.sqrt(35.0 / pi),
+        ),
+    )
+    assert [len(band) for band in SH_NORMALISATION] == [len(band) for band in closed_forms]
+    for band, (literals, exact) in enumerate(zip(SH_NORMALISATION, closed_forms)):
+        for literal, value in zip(literals, exact):
+            assert literal.hex() == value.hex(), f"band {band}: {literal!r} is not {value!r}"
 
 
 def test_fields_run_in_float32_on_cpu_without_hard_cuda_calls():

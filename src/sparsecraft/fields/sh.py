@@ -8,32 +8,30 @@ to [0, 1] and maps them back internally; this function takes the unit directions
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from sparsecraft.errors import ConfigError
 
 MAX_SH_DEGREE = 5
 
-# Normalisation constants K_l^m written out from their closed forms.
-_C0 = 0.5 * math.sqrt(1.0 / math.pi)
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
-_C2_XY = 0.5 * math.sqrt(15.0 / math.pi)
-_C2_Z = 0.25 * math.sqrt(5.0 / math.pi)
-_C2_X2Y2 = 0.25 * math.sqrt(15.0 / math.pi)
-_C3_3 = 0.25 * math.sqrt(35.0 / (2.0 * math.pi))
-_C3_2 = 0.5 * math.sqrt(105.0 / math.pi)
-_C3_1 = 0.25 * math.sqrt(21.0 / (2.0 * math.pi))
-_C3_0 = 0.25 * math.sqrt(7.0 / math.pi)
-_C3_2B = 0.25 * math.sqrt(105.0 / math.pi)
-_C4_4 = 0.75 * math.sqrt(35.0 / math.pi)
-_C4_3 = 0.75 * math.sqrt(35.0 / (2.0 * math.pi))
-_C4_2 = 0.75 * math.sqrt(5.0 / math.pi)
-_C4_1 = 0.75 * math.sqrt(5.0 / (2.0 * math.pi))
-_C4_0 = (3.0 / 16.0) * math.sqrt(1.0 / math.pi)
-_C4_2B = (3.0 / 8.0) * math.sqrt(5.0 / math.pi)
-_C4_4B = (3.0 / 16.0) * math.sqrt(35.0 / math.pi)
+# The normalisation constants K_l^m of each band l, in the order the basis below first uses them, as
+# literals the way tcnn's own SH code writes them: one table instead of seventeen names. Their closed
+# forms live in tests/test_fields.py, which checks that every literal is its closed form to the bit.
+SH_NORMALISATION: tuple[tuple[float, ...], ...] = (
+    (0.28209479177387814,),
+    (0.4886025119029199,),
+    (1.0925484305920792, 0.31539156525252005, 0.5462742152960396),
+    (0.5900435899266435, 2.890611442640554, 0.4570457994644658, 0.3731763325901154, 1.445305721320277),
+    (
+        2.5033429417967046,
+        1.7701307697799304,
+        0.9461746957575601,
+        0.6690465435572892,
+        0.10578554691520431,
+        0.47308734787878004,
+        0.6258357354491761,
+    ),
+)
 
 
 def sh_output_dim(degree: int) -> int:
@@ -51,38 +49,43 @@ def spherical_harmonics(directions: torch.Tensor, degree: int = 4) -> torch.Tens
     if directions.shape[-1] != 3:
         raise ValueError(f"spherical_harmonics expects (P, 3) directions, got {tuple(directions.shape)}")
     x, y, z = directions.unbind(-1)
-    values = [torch.full_like(x, _C0)]
+    (c0,) = SH_NORMALISATION[0]
+    values = [torch.full_like(x, c0)]
     if degree > 1:
-        values += [-_C1 * y, _C1 * z, -_C1 * x]
+        (c1,) = SH_NORMALISATION[1]
+        values += [-c1 * y, c1 * z, -c1 * x]
     if degree > 2:
+        c2_xy, c2_z, c2_x2y2 = SH_NORMALISATION[2]
         xx, yy, zz = x * x, y * y, z * z
         values += [
-            _C2_XY * x * y,
-            -_C2_XY * y * z,
-            _C2_Z * (3.0 * zz - 1.0),
-            -_C2_XY * x * z,
-            _C2_X2Y2 * (xx - yy),
+            c2_xy * x * y,
+            -c2_xy * y * z,
+            c2_z * (3.0 * zz - 1.0),
+            -c2_xy * x * z,
+            c2_x2y2 * (xx - yy),
         ]
     if degree > 3:
+        c3_3, c3_2, c3_1, c3_0, c3_2b = SH_NORMALISATION[3]
         values += [
-            _C3_3 * y * (yy - 3.0 * xx),
-            _C3_2 * x * y * z,
-            _C3_1 * y * (1.0 - 5.0 * zz),
-            _C3_0 * z * (5.0 * zz - 3.0),
-            _C3_1 * x * (1.0 - 5.0 * zz),
-            _C3_2B * z * (xx - yy),
-            _C3_3 * x * (3.0 * yy - xx),
+            c3_3 * y * (yy - 3.0 * xx),
+            c3_2 * x * y * z,
+            c3_1 * y * (1.0 - 5.0 * zz),
+            c3_0 * z * (5.0 * zz - 3.0),
+            c3_1 * x * (1.0 - 5.0 * zz),
+            c3_2b * z * (xx - yy),
+            c3_3 * x * (3.0 * yy - xx),
         ]
     if degree > 4:
+        c4_4, c4_3, c4_2, c4_1, c4_0, c4_2b, c4_4b = SH_NORMALISATION[4]
         values += [
-            _C4_4 * x * y * (xx - yy),
-            _C4_3 * y * z * (yy - 3.0 * xx),
-            _C4_2 * x * y * (7.0 * zz - 1.0),
-            _C4_1 * y * z * (3.0 - 7.0 * zz),
-            _C4_0 * (35.0 * zz * zz - 30.0 * zz + 3.0),
-            _C4_1 * x * z * (3.0 - 7.0 * zz),
-            _C4_2B * (xx - yy) * (7.0 * zz - 1.0),
-            _C4_3 * x * z * (3.0 * yy - xx),
-            _C4_4B * (xx * (xx - 3.0 * yy) - yy * (3.0 * xx - yy)),
+            c4_4 * x * y * (xx - yy),
+            c4_3 * y * z * (yy - 3.0 * xx),
+            c4_2 * x * y * (7.0 * zz - 1.0),
+            c4_1 * y * z * (3.0 - 7.0 * zz),
+            c4_0 * (35.0 * zz * zz - 30.0 * zz + 3.0),
+            c4_1 * x * z * (3.0 - 7.0 * zz),
+            c4_2b * (xx - yy) * (7.0 * zz - 1.0),
+            c4_3 * x * z * (3.0 * yy - xx),
+            c4_4b * (xx * (xx - 3.0 * yy) - yy * (3.0 * xx - yy)),
         ]
     return torch.stack(values, dim=-1)
