@@ -92,15 +92,30 @@ class PosedShape(Shape):
 
 
 @dataclass(frozen=True)
-class RoundedBox(PosedShape):
+class RoundedShape(PosedShape):
+    """A posed solid whose edges are rounded by ``rounding`` with its outer size kept: the distance to
+    the solid shrunk by ``rounding``, less ``rounding`` (:func:`rounded_box_distance`). ``rounding`` is
+    keyword-only, like ``rotation``, because a dataclass puts a base's fields before the subclass's sizes."""
+
+    rounding: float = field(kw_only=True)
+
+    def inner_excess(self, local: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
+        """local: (P, 3) -> each point's excess over the shrunk solid along each of its D axes (P, D)."""
+        raise NotImplementedError
+
+    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
+        return rounded_box_distance(self.inner_excess(local), self.rounding)
+
+
+@dataclass(frozen=True)
+class RoundedBox(RoundedShape):
     """Box with half extents ``half_size`` whose edges are rounded with ``rounding`` (outer size kept)."""
 
     half_size: Vec3
-    rounding: float
 
-    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
+    def inner_excess(self, local: torch.Tensor) -> torch.Tensor:
         inner_box = _tensor(self.half_size, local) - self.rounding
-        return rounded_box_distance(local.abs() - inner_box, self.rounding)
+        return local.abs() - inner_box
 
 
 @dataclass(frozen=True)
@@ -132,17 +147,16 @@ class Capsule(Shape):
 
 
 @dataclass(frozen=True)
-class RoundedCylinder(PosedShape):
+class RoundedCylinder(RoundedShape):
     """Cylinder around the local z axis (radius, half height) with edges rounded by ``rounding``."""
 
     radius: float
     half_height: float
-    rounding: float
 
-    def local_sdf(self, local: torch.Tensor) -> torch.Tensor:
+    def inner_excess(self, local: torch.Tensor) -> torch.Tensor:
         radial = local[:, :2].norm(dim=-1) - (self.radius - self.rounding)
         axial = local[:, 2].abs() - (self.half_height - self.rounding)
-        return rounded_box_distance(torch.stack([radial, axial], dim=-1), self.rounding)
+        return torch.stack([radial, axial], dim=-1)
 
 
 @dataclass(frozen=True)
