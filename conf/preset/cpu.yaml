@@ -9,10 +9,11 @@ trainer:
   max_steps: 2000
 model:
   num_samples_per_ray: 256
-  # Evaluation renders march at the training density. model.eval_num_samples_per_ray=512 renders
-  # sharper (dtu_scan24 25,22,28, protocol=masked: masked PSNR 20.37 -> 20.55 dB, the same weights) at
-  # 1.6x the time per view; both dtu_scan24 preset runs then measured 16.5 and 15.9 min on 2 cores
-  # (11.0 and 12.0 at 256), past the 15 minutes this preset is sized for.
+  # Evaluation renders march at twice the training density: on dtu_scan24 25,22,28 (protocol=masked)
+  # the same weights give masked PSNR 20.33 dB against 20.18 at 256 (1024 adds nothing: 20.57 against
+  # 20.55 on an earlier checkpoint). Since evaluation skips the background behind opaque rays and makes
+  # cache-sized field calls, this fits the 15 minutes the preset is sized for (speed.md, preset rows).
+  eval_num_samples_per_ray: 512
   background_samples: 16
   sdf_field:
     n_levels: 16
