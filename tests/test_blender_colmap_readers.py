@@ -28,7 +28,13 @@ from sparsecraft.scene.io import (
     write_image_atomic,
 )
 from sparsecraft.scene.scene import Scene
-from sparsecraft.scene.visual_hull import carve_visual_hull, mask_iou, render_hull_masks, voxel_centres
+from sparsecraft.scene.visual_hull import (
+    carve_visual_hull,
+    first_occupied_points,
+    mask_iou,
+    render_hull_masks,
+    voxel_centres,
+)
 
 HEIGHT, WIDTH = 48, 64
 WORLD_SCALE = 2.7
@@ -466,6 +472,29 @@ def test_visual_hull_of_a_sphere():
     iou = mask_iou(rendered, masks)
     assert float(iou.min()) > 0.85
     assert float(mask_iou(masks[0], masks[0])) == 1.0 and float(mask_iou(masks[0], ~masks[0])) == 0.0
+
+
+def test_rays_first_enter_a_voxel_sphere_at_its_surface():
+    resolution, radius = 64, 0.5
+    voxel = 2.0 / resolution
+    occupancy = voxel_centres(resolution).norm(dim=-1) < radius
+    generator = torch.Generator().manual_seed(0)
+    origins = 3.0 * torch.nn.functional.normalize(
+        torch.randn(400, 3, generator=generator, dtype=torch.float64), dim=-1
+    )
+    targets = 0.8 * (torch.rand(400, 3, generator=generator, dtype=torch.float64) - 0.5)
+    directions = torch.nn.functional.normalize(targets - origins, dim=-1)
+    first, hit = first_occupied_points(occupancy, (origins, directions), steps_per_voxel=4)
+    along = -(origins * directions).sum(dim=-1, keepdim=True)
+    closest = (origins + along * directions).norm(dim=-1)
+    # A ray that passes well inside the sphere enters it, one that passes well outside does not, and an
+    # entry lies on the voxelised surface: within a voxel's diagonal inside, a step outside.
+    assert bool(hit[closest < radius - 2 * voxel].all()) and not bool(hit[closest > radius + 2 * voxel].any())
+    entry = first[hit].norm(dim=-1)
+    assert float(entry.min()) > radius - 3**0.5 * voxel and float(entry.max()) < radius + 3**0.5 * voxel
+    assert torch.equal(first[~hit], origins[~hit])
+    empty_first, empty_hit = first_occupied_points(occupancy, (origins[:0], directions[:0]))
+    assert empty_first.shape == (0, 3) and empty_hit.shape == (0,)
 
 
 def test_test_split_from_its_own_file_shares_the_training_frame(tmp_path):

@@ -89,6 +89,46 @@ def carve_visual_hull(
     return inside.reshape(resolution, resolution, resolution)
 
 
+def first_occupied_points(
+    occupancy: torch.Tensor,
+    rays: tuple[torch.Tensor, torch.Tensor],
+    radius: float = 1.0,
+    steps_per_voxel: int = 2,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where rays first enter an occupied voxel of the grid (e.g. a carved visual hull).
+
+    occupancy: (R, R, R) bool; rays: origins and unit directions, each (P, 3). Each ray is marched through
+    the cube [-radius, radius]^3 in steps of 1 / ``steps_per_voxel`` voxel, so a hit is found to within
+    that step. Returns the first occupied sample (P, 3) (the origin where there is none) and hit (P,) bool.
+    """
+    origins, directions = rays
+    resolution = occupancy.shape[0]
+    voxel = 2.0 * radius / resolution
+    inverse = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+    t0, t1 = (-radius - origins) * inverse, (radius - origins) * inverse
+    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(0.0)
+    far = torch.maximum(t0, t1).amin(dim=-1)
+    step = voxel / steps_per_voxel
+    first = origins.clone()
+    hit = torch.zeros(origins.shape[0], dtype=torch.bool, device=origins.device)
+    if origins.shape[0] == 0:
+        return first, hit
+    distance = near.clone()
+    num_steps = int(torch.ceil((far - near).clamp_min(0.0).max() / step).item()) + 1
+    # One step of every ray at a time: memory stays at a few (P, 3) tensors however long the rays are.
+    for _ in range(num_steps):
+        active = ~hit & (distance <= far)
+        if not bool(active.any()):
+            break
+        points = origins + distance[:, None] * directions
+        cells = torch.floor((points + radius) / voxel).long().clamp(0, resolution - 1)
+        occupied = active & occupancy[cells[:, 0], cells[:, 1], cells[:, 2]]
+        first[occupied] = points[occupied]
+        hit |= occupied
+        distance = distance + step
+    return first, hit
+
+
 def surface_voxels(occupancy: torch.Tensor) -> torch.Tensor:
     """Occupied voxels with at least one empty (or out-of-grid) 6-neighbour. occupancy: (R, R, R) bool.
 
