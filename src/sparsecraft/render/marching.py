@@ -192,9 +192,7 @@ def steps_in_occupied_groups(
     kept = torch.nonzero(near_occupied).squeeze(1)
     group_ray, first_step = group_ray[kept], first_step[kept]
     steps_per_group = torch.minimum(counts[group_ray] - first_step, torch.full_like(first_step, group))
-    ray_ids = torch.repeat_interleave(group_ray, steps_per_group)
-    first_of_group = torch.repeat_interleave(steps_per_group.cumsum(0) - steps_per_group, steps_per_group)
-    within = torch.arange(ray_ids.shape[0], device=rays.device) - first_of_group
+    ray_ids, within = ray_steps(group_ray, steps_per_group)
     return ray_ids, torch.repeat_interleave(first_step, steps_per_group) + within
 
 
