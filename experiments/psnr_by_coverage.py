@@ -26,6 +26,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+from sparsecraft.callbacks.mesh_export import constrained_region
 from sparsecraft.eval.dtu_clean import dilate_masks
 from sparsecraft.eval.image_metrics import psnr
 from sparsecraft.scene.cameras import image_rays
@@ -33,7 +34,6 @@ from sparsecraft.scene.io import atomic_write_text, read_image
 from sparsecraft.scene.visual_hull import (
     carve_visual_hull,
     first_occupied_points,
-    in_visual_hull,
     voxel_centres,
 )
 
@@ -55,7 +55,8 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
     # Only the bounding sphere is reconstructed: the hull left uncarved beyond it (space few views see)
     # would otherwise be taken for the surface.
     hull &= voxel_centres(resolution).norm(dim=-1) <= float(cfg.model.radius)
-    framed_anywhere = torch.ones(train.num_views, train.height, train.width, dtype=torch.bool)
+    # The mesh export's "seen" region: inside at least one training image.
+    in_training_frustum = constrained_region(train, "seen", False, "cpu")
     rows = []
     for index in range(test.num_views):
         stem = Path(test.names[index]).stem
@@ -67,7 +68,7 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
         mask = test.masks[index].bool()
         origins, directions = image_rays(test.intrinsics[index], test.scene_to_camera[index], *mask.shape)
         entry, hit = first_occupied_points(hull, (origins[mask].double(), directions[mask].double()))
-        framed = in_visual_hull(entry, framed_anywhere, train.intrinsics, train.scene_to_camera)
+        framed = in_training_frustum(entry)
         unframed = torch.zeros_like(mask)
         unframed[mask] = hit & ~framed
         rows.append(
