@@ -498,12 +498,16 @@ def table(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+# What a run without arguments measures; ``preset`` (~27 minutes) only when named.
+DEFAULT_SECTIONS = ("encoder", "train", "demo", "eval", "view")
+
+
 def main(argv: list[str]) -> int:
-    sections = argv or ["encoder", "train", "demo", "eval", "view"]
-    unknown = set(sections) - {"encoder", "train", "demo", "eval", "view", "preset"}
+    sections = argv or list(DEFAULT_SECTIONS)
+    unknown = set(sections) - {*DEFAULT_SECTIONS, "preset"}
     if unknown:
         print(
-            f"unknown section(s) {sorted(unknown)}: encoder | train | demo | eval | view | preset",
+            f"unknown section(s) {sorted(unknown)}: {' | '.join([*DEFAULT_SECTIONS, 'preset'])}",
             file=sys.stderr,
         )
         return 2
