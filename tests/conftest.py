@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,15 @@ def finished_tiny_run(tmp_path_factory) -> Path:
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     return run_dir
+
+
+@pytest.fixture
+def warm_cache(finished_tiny_run, tmp_path) -> Path:
+    """A copy, for this test's runs to read and write, of the cache the finished tiny run filled: the
+    built-in scene's renders at 80x60 and the TINY command's cues. A run that starts from it skips ~15 s
+    of scene rendering and stereo (the cold path is the finished run's own); its other configs still
+    compute and cache their own entries."""
+    return Path(shutil.copytree(finished_tiny_run.parent / "cache", tmp_path / "cache"))
 
 
 def write_dtu(scene, root: Path) -> Path:

@@ -220,7 +220,7 @@ def test_int32_corner_indices_give_the_same_values_and_gradients_and_halve_the_s
 
 
 @pytest.mark.slow
-def test_a_training_step_syncs_the_host_at_most_three_times(tmp_path, single_thread, monkeypatch):
+def test_a_training_step_syncs_the_host_at_most_three_times(tmp_path, single_thread, monkeypatch, warm_cache):
     import lightning as L
     from tests.host_syncs import HostSyncCounter
     from tests.test_end_to_end import TINY
@@ -228,7 +228,7 @@ def test_a_training_step_syncs_the_host_at_most_three_times(tmp_path, single_thr
 
     from sparsecraft.run import build
 
-    monkeypatch.setenv("SPARSECRAFT_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SPARSECRAFT_CACHE", str(warm_cache))
     without_cues = [override for override in TINY if not override.startswith("mvs.")] + ["mvs=none"]
     cfg = run_config(
         [*without_cues, "trainer.max_steps=14", "logger=none", "test=false", "callbacks.mesh_export=null"]
@@ -290,14 +290,16 @@ def test_a_run_records_the_backend_it_resolved(finished_tiny_run):
 
 
 @pytest.mark.slow
-def test_a_torch_grid_checkpoint_resumes_training_on_the_tcnn_grid(tmp_path, monkeypatch, stand_in_tcnn):
+def test_a_torch_grid_checkpoint_resumes_training_on_the_tcnn_grid(
+    tmp_path, monkeypatch, stand_in_tcnn, warm_cache
+):
     import lightning as L
     from tests.test_end_to_end import TINY
     from tests.test_experiments_in_process import run_config
 
     from sparsecraft.run import build
 
-    monkeypatch.setenv("SPARSECRAFT_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SPARSECRAFT_CACHE", str(warm_cache))
     base = [override for override in TINY if not override.startswith("mvs.")] + ["mvs=none", "logger=none"]
     base += ["test=false", "callbacks.mesh_export=null", f"paths.output_dir={tmp_path}"]
     base += ["trainer.val_check_interval=1000", "callbacks.checkpoint.every_n_train_steps=4"]

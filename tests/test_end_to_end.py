@@ -55,10 +55,10 @@ def scalars(run_dir: Path, tag: str) -> list[tuple[int, float]]:
 
 
 @pytest.mark.slow
-def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
+def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path, warm_cache):
     run_dir = tmp_path / "run"
     overrides = ("trainer.max_steps=250", "callbacks.progressive.sdf_levels.update_steps=20")
-    finish(run_command(run_dir, tmp_path / "cache", *overrides))
+    finish(run_command(run_dir, warm_cache, *overrides))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     # The photometric term falls (the total rises with the Taylor weights' ramp 0.001 -> 1); it is
     # logged every 10 steps from 256 rays, so means of several values: 0.095 -> 0.064 in calibration.
@@ -102,7 +102,7 @@ def test_training_lowers_the_loss_and_recovers_the_surface(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):
+def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path, warm_cache):
     run_dir = tmp_path / "run"
     overrides = (
         "trainer.max_steps=60",
@@ -110,7 +110,7 @@ def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):
         "callbacks.progressive.sdf_levels.update_steps=10",
         "test=false",
     )
-    process = run_command(run_dir, tmp_path / "cache", *overrides, start_new_session=True)
+    process = run_command(run_dir, warm_cache, *overrides, start_new_session=True)
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     deadline = time.time() + 400
     while time.time() < deadline and process.poll() is None:
@@ -128,7 +128,7 @@ def test_a_killed_run_resumes_from_last_checkpoint_and_finishes(tmp_path):
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
     assert not (run_dir / "metrics.json").exists()
-    output = finish(run_command(run_dir, tmp_path / "cache", *overrides))
+    output = finish(run_command(run_dir, warm_cache, *overrides))
     assert "resuming from" in output
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["global_step"] == 60

@@ -40,21 +40,19 @@ def error_line(result: subprocess.CompletedProcess) -> str:
 
 
 @pytest.mark.slow
-def test_non_finite_losses_are_skipped_then_stop_the_run_naming_the_step_and_term(tmp_path):
+def test_non_finite_losses_are_skipped_then_stop_the_run_naming_the_step_and_term(tmp_path, warm_cache):
     run_dir = tmp_path / "run"
     overrides = (
         "trainer.max_steps=40",
         "callbacks.checkpoint.every_n_train_steps=5",
         "system.max_nonfinite_steps=5",
     )
-    good = run(
-        run_dir, tmp_path / "cache", *overrides, "trainer.max_steps=10", "test=false", "export_mesh=false"
-    )
+    good = run(run_dir, warm_cache, *overrides, "trainer.max_steps=10", "test=false", "export_mesh=false")
     assert good.returncode == 0, good.stderr[-3000:]
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     (run_dir / "metrics.json").unlink()
     # From step 10 on, the colour loss is multiplied by NaN: every step is skipped, the fifth stops.
-    line = error_line(run(run_dir, tmp_path / "cache", *overrides, "system.losses.rgb.value=nan"))
+    line = error_line(run(run_dir, warm_cache, *overrides, "system.losses.rgb.value=nan"))
     assert "steps 10 to 14: loss term 'rgb' non-finite in all of them" in line
     assert f"the last good checkpoint {checkpoint} is kept" in line
     check_checkpoint(checkpoint)  # still there, finite, loadable
@@ -62,10 +60,10 @@ def test_non_finite_losses_are_skipped_then_stop_the_run_naming_the_step_and_ter
 
 
 @pytest.mark.slow
-def test_a_diverged_network_ends_with_one_line_and_writes_only_finite_checkpoints(tmp_path):
+def test_a_diverged_network_ends_with_one_line_and_writes_only_finite_checkpoints(tmp_path, warm_cache):
     run_dir = tmp_path / "run"
     # lr=1e6 drives the weights to ~1e6: training losses may stay finite, the renders overflow.
-    line = error_line(run(run_dir, tmp_path / "cache", "trainer.max_steps=30", "system.optimizer.lr=1e6"))
+    line = error_line(run(run_dir, warm_cache, "trainer.max_steps=30", "system.optimizer.lr=1e6"))
     assert "non-finite" in line and ("step" in line or "view" in line)
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     if checkpoint.exists():
@@ -74,20 +72,18 @@ def test_a_diverged_network_ends_with_one_line_and_writes_only_finite_checkpoint
 
 
 @pytest.mark.slow
-def test_a_truncated_checkpoint_names_the_file_and_resume_false(tmp_path):
+def test_a_truncated_checkpoint_names_the_file_and_resume_false(tmp_path, warm_cache):
     run_dir = tmp_path / "run"
     overrides = ("trainer.max_steps=10", "callbacks.checkpoint.every_n_train_steps=5", "test=false")
-    first = run(run_dir, tmp_path / "cache", *overrides, "trainer.max_steps=5", "export_mesh=false")
+    first = run(run_dir, warm_cache, *overrides, "trainer.max_steps=5", "export_mesh=false")
     assert first.returncode == 0, first.stderr[-3000:]
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     data = checkpoint.read_bytes()
     checkpoint.write_bytes(data[: len(data) // 2])
-    line = error_line(
-        run(run_dir, tmp_path / "cache", *overrides, "trainer.max_steps=5", "export_mesh=false")
-    )
+    line = error_line(run(run_dir, warm_cache, *overrides, "trainer.max_steps=5", "export_mesh=false"))
     assert str(checkpoint) in line and "resume=false" in line
     assert checkpoint.read_bytes() == data[: len(data) // 2]  # left for the user to inspect
-    again = run(run_dir, tmp_path / "cache", *overrides, "export_mesh=false", "resume=false")
+    again = run(run_dir, warm_cache, *overrides, "export_mesh=false", "resume=false")
     assert again.returncode == 0, again.stderr[-3000:]
 
 
@@ -131,12 +127,12 @@ def test_check_checkpoint_names_damaged_and_non_finite_files(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_during_training_writes_the_checkpoint_and_exits_143(tmp_path):
+def test_sigterm_during_training_writes_the_checkpoint_and_exits_143(tmp_path, warm_cache):
     import signal
     import time
 
     run_dir = tmp_path / "run"
-    env = dict(os.environ, SPARSECRAFT_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, SPARSECRAFT_CACHE=str(warm_cache), PYTHONUNBUFFERED="1")
     overrides = ["trainer.max_steps=400", "callbacks.checkpoint.every_n_train_steps=1000"]
     command = [sys.executable, "-m", "sparsecraft.run", *TINY, *overrides, f"hydra.run.dir={run_dir}"]
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

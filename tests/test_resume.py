@@ -33,8 +33,10 @@ class StopAt(L.Callback):
 
 
 @pytest.mark.slow
-def test_a_resumed_run_ends_with_the_parameters_of_an_uninterrupted_one(tmp_path, monkeypatch, single_thread):
-    monkeypatch.setenv("SPARSECRAFT_CACHE", str(tmp_path / "cache"))
+def test_a_resumed_run_ends_with_the_parameters_of_an_uninterrupted_one(
+    tmp_path, monkeypatch, single_thread, warm_cache
+):
+    monkeypatch.setenv("SPARSECRAFT_CACHE", str(warm_cache))
     overrides = [*TINY, "trainer.max_steps=12", "logger=none", "test=false", "callbacks.mesh_export=null"]
     # Cues, occupancy refreshes (every 16 steps, a full sweep in warm-up) and a pool refresh at step 8.
     overrides += ["trainer.val_check_interval=1000", "callbacks.checkpoint.every_n_train_steps=5"]

@@ -137,7 +137,7 @@ def test_the_viewer_serves_a_finished_run(finished_tiny_run):
 
 
 @pytest.mark.slow
-def test_viewer_true_serves_while_the_run_trains(tmp_path):
+def test_viewer_true_serves_while_the_run_trains(tmp_path, warm_cache):
     import os
     import subprocess
     import sys
@@ -147,7 +147,7 @@ def test_viewer_true_serves_while_the_run_trains(tmp_path):
 
     port = free_port()
     run_dir = tmp_path / "run"
-    env = dict(os.environ, SPARSECRAFT_CACHE=str(tmp_path / "cache"))
+    env = dict(os.environ, SPARSECRAFT_CACHE=str(warm_cache))
     command = [sys.executable, "-m", "sparsecraft.run", *TINY, "trainer.max_steps=200", "test=false"]
     command += [
         "export_mesh=false",

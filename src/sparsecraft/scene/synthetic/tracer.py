@@ -108,17 +108,26 @@ def background(model: SyntheticModel, directions: torch.Tensor) -> torch.Tensor:
     return bottom + weight * (top - bottom)
 
 
-def render_view(
+# Rays of one sphere trace when several views are rendered together: each step of the trace costs a
+# fixed ~15 small torch calls, so one view of 80x60 at a time spent most of its time on call overhead
+# (49 views: 8.6 s one by one, see render_views); 2^20 rays keep a trace's tensors near 100 MB.
+TRACE_RAYS = 1 << 20
+
+
+def render_views(
     model: SyntheticModel, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor, height: int, width: int
 ) -> dict[str, torch.Tensor]:
-    """Render one view of the model.
+    """Render views of the model, all their rays in one sphere trace.
 
-    intrinsics: (3, 3); scene_to_camera: (4, 4) rigid OpenCV extrinsics in the scene frame. Returns
-    ``rgb`` (H, W, 3) in [0, 1], ``mask`` (H, W) bool, ``depth`` (H, W) z-depth in scene units (0 on
-    misses), ``normals`` (H, W, 3) unit (0 on misses) and ``albedo`` (H, W, 3) (0 on misses), float32.
+    intrinsics: (V, 3, 3); scene_to_camera: (V, 4, 4) rigid OpenCV extrinsics in the scene frame. Returns
+    ``rgb`` (V, H, W, 3) in [0, 1], ``mask`` (V, H, W) bool, ``depth`` (V, H, W) z-depth in scene units
+    (0 on misses), ``normals`` (V, H, W, 3) unit (0 on misses) and ``albedo`` (V, H, W, 3) (0 on misses),
+    float32.
     """
-    origins, directions = image_rays(intrinsics, scene_to_camera, height, width)
-    origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    views = len(intrinsics)
+    rays = [image_rays(intrinsics[v], scene_to_camera[v], height, width) for v in range(views)]
+    origins = torch.cat([view_origins.reshape(-1, 3) for view_origins, _ in rays])
+    directions = torch.cat([view_directions.reshape(-1, 3) for _, view_directions in rays])
     t, hit = sphere_trace(model, origins, directions)
     rgb = background(model, directions)
     normals = torch.zeros_like(rgb)
@@ -129,22 +138,40 @@ def render_view(
         hit_normals = sdf_normals(model.sdf, points).float()
         rgb[hit], albedo[hit] = shade(model, points, hit_normals, directions[hit])
         normals[hit] = hit_normals
-        axis = scene_to_camera[2, :3].to(directions.dtype)
-        depth[hit] = t[hit] * (directions[hit] @ axis)
+        optical_axes = scene_to_camera[:, 2, :3].to(directions.dtype).repeat_interleave(height * width, dim=0)
+        depth[hit] = t[hit] * (directions[hit] * optical_axes[hit]).sum(dim=-1)
     return {
-        "rgb": rgb.reshape(height, width, 3),
-        "mask": hit.reshape(height, width),
-        "depth": depth.reshape(height, width),
-        "normals": normals.reshape(height, width, 3),
-        "albedo": albedo.reshape(height, width, 3),
+        "rgb": rgb.reshape(views, height, width, 3),
+        "mask": hit.reshape(views, height, width),
+        "depth": depth.reshape(views, height, width),
+        "normals": normals.reshape(views, height, width, 3),
+        "albedo": albedo.reshape(views, height, width, 3),
+    }
+
+
+def render_view(
+    model: SyntheticModel, intrinsics: torch.Tensor, scene_to_camera: torch.Tensor, height: int, width: int
+) -> dict[str, torch.Tensor]:
+    """Render one view of the model: ``render_views`` of intrinsics (3, 3) and scene_to_camera (4, 4),
+    each image without the view axis (rgb (H, W, 3), ...)."""
+    return {
+        key: value[0]
+        for key, value in render_views(model, intrinsics[None], scene_to_camera[None], height, width).items()
     }
 
 
 def _render_views(
     model: SyntheticModel, layout: CameraLayout, height: int, width: int
 ) -> dict[str, np.ndarray]:
-    views = [
-        render_view(model, layout.intrinsics[i], layout.scene_to_camera[i], height, width)
-        for i in range(len(layout.view_ids))
+    per_trace = max(TRACE_RAYS // (height * width), 1)
+    groups = [
+        render_views(
+            model,
+            layout.intrinsics[first : first + per_trace],
+            layout.scene_to_camera[first : first + per_trace],
+            height,
+            width,
+        )
+        for first in range(0, len(layout.view_ids), per_trace)
     ]
-    return {key: torch.stack([view[key] for view in views]).numpy() for key in views[0]}
+    return {key: torch.cat([group[key] for group in groups]).numpy() for key in groups[0]}
