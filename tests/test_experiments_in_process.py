@@ -68,13 +68,15 @@ def test_experiment_fits_two_steps_tests_and_exports_in_process(
     overrides = [f"+experiment={experiment}", *TINY_MODEL, *data, "trainer.max_steps=2"]
     overrides += ["trainer.val_check_interval=2", "callbacks.checkpoint.every_n_train_steps=2"]
     overrides += ["mvs.min_points=10", f"paths.output_dir={tmp_path}"]
-    bare = run_config([f"+experiment={experiment}", *data])
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        bare = compose(config_name="config", overrides=[f"+experiment={experiment}", *data])
     with_cues = bool(bare.get("mvs")) and "_target_" in bare.mvs
     if not with_cues:  # e.g. demo_24view: mvs=none, no key to set
         overrides = [override for override in overrides if not override.startswith("mvs.")]
     elif bare.mvs._target_.endswith("PatchMatchConfig"):
         # Tiny sweeps: the stereo's accuracy has its own tests; here the cues only have to flow.
-        overrides += ["+mvs.iterations=2", "+mvs.fine_iterations=1", "+mvs.geometric_iterations=0"]
+        overrides += ["+mvs.iterations=1", "+mvs.fine_iterations=1", "+mvs.geometric_iterations=0"]
+        overrides += ["+mvs.num_sources=2"]
     cfg = run_config(overrides)
 
     L.seed_everything(0)
