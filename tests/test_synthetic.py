@@ -285,3 +285,16 @@ def test_polyline_tube_matches_brute_force():
     h = ((pa * ba).sum(-1) / (ba * ba).sum(-1)).clamp(0, 1)
     brute = (pa - h[..., None] * ba).norm(dim=-1).min(dim=-1).values - tube.radius
     assert torch.allclose(tube.sdf(points), brute, atol=1e-6)
+
+
+def test_views_traced_together_equal_each_view_traced_alone():
+    # One sphere trace over several views' rays must not mix them: every image, and its depth along its
+    # own camera's axis, as when the view is rendered on its own.
+    model = syn.synthetic_model("primitives", 0)
+    layout = syn.camera_layout(3, 40, 30, VIEWS)
+    together = syn.render_views(model, layout.intrinsics, layout.scene_to_camera, 30, 40)
+    for index in range(3):
+        alone = syn.render_view(model, layout.intrinsics[index], layout.scene_to_camera[index], 30, 40)
+        assert alone["mask"].any()
+        for key, image in alone.items():
+            assert torch.equal(together[key][index], image), key

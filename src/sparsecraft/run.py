@@ -296,10 +296,6 @@ def interrupted(trainer: L.Trainer, last: Path, signal_name: str, save: bool) ->
 
 
 def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
-    import lightning as L
-
-    from sparsecraft.callbacks.checkpoint_io import check_checkpoint
-
     output_dir = Path(hydra_config.runtime.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(output_dir)
@@ -311,6 +307,11 @@ def _train(cfg: DictConfig, hydra_config: HydraConf) -> dict:
             f"fit=false evaluates the run's checkpoint {last}, but {reason}: point hydra.run.dir at a "
             "trained run (with resume=true), or train it (fit=true)"
         )
+    # Imported after the checks above, which then answer without Lightning's ~3 s import.
+    import lightning as L
+
+    from sparsecraft.callbacks.checkpoint_io import check_checkpoint
+
     device = run_device(cfg.trainer.get("accelerator", "auto"))
     for note in resolve_for_device(cfg, device):
         log.info(note)
