@@ -77,9 +77,12 @@ def test_fused_matches_torch_in_float64_outside_the_cube_and_with_masking():
 def test_fused_table_gradient_passes_gradcheck():
     _, fused = twin_grids(MIXED, dtype=torch.float64)
     points = sample_points(20, torch.float64)
+
     # fast_mode compares the analytic and numerical vector-Jacobian products along random directions:
     # every table entry still enters, without one numerical derivative per entry (17 s in full mode).
-    encode = lambda table: _encode_with(fused, table, points)  # noqa: E731
+    def encode(table: torch.Tensor) -> torch.Tensor:
+        return _encode_with(fused, table, points)
+
     assert torch.autograd.gradcheck(encode, (fused.table,), fast_mode=True)
 
 

@@ -108,9 +108,10 @@ def background(model: SyntheticModel, directions: torch.Tensor) -> torch.Tensor:
     return bottom + weight * (top - bottom)
 
 
-# Rays of one sphere trace when several views are rendered together: each step of the trace costs a
-# fixed ~15 small torch calls, so one view of 80x60 at a time spent most of its time on call overhead
-# (49 views: 8.6 s one by one, see render_views); 2^20 rays keep a trace's tensors near 100 MB.
+# Rays of one sphere trace when several views are rendered together: each step of the trace makes ~15
+# small torch calls whatever the number of rays, so tracing one small view at a time was mostly call
+# overhead (the 49 views at 80x60: 10.0 s one at a time, 1.0 s in one trace; at 200x150 16.5 s against
+# 4.3 s; the same arrays bit for bit). 2^20 rays bound a trace's (rays, 3) float32 tensors to 12 MB each.
 TRACE_RAYS = 1 << 20
 
 
