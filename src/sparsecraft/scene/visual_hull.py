@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from sparsecraft.render.marching import ray_aabb_intersect
 from sparsecraft.scene.cameras import invert_rigid, pixel_grid, rays_from_pixels
 
 
@@ -104,10 +105,7 @@ def first_occupied_points(
     origins, directions = rays
     resolution = occupancy.shape[0]
     voxel = 2.0 * radius / resolution
-    inverse = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
-    t0, t1 = (-radius - origins) * inverse, (radius - origins) * inverse
-    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(0.0)
-    far = torch.maximum(t0, t1).amin(dim=-1)
+    near, far, crosses = ray_aabb_intersect(origins, directions, radius)
     step = voxel / steps_per_voxel
     first = origins.clone()
     hit = torch.zeros(origins.shape[0], dtype=torch.bool, device=origins.device)
@@ -117,7 +115,7 @@ def first_occupied_points(
     num_steps = int(torch.ceil((far - near).clamp_min(0.0).max() / step).item()) + 1
     # One step of every ray at a time: memory stays at a few (P, 3) tensors however long the rays are.
     for _ in range(num_steps):
-        active = ~hit & (distance <= far)
+        active = crosses & ~hit & (distance <= far)
         if not bool(active.any()):
             break
         points = origins + distance[:, None] * directions
