@@ -1,13 +1,20 @@
 """C++ extensions compiled on first use (``torch.utils.cpp_extension.load``) and cached under
-``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``): the fused hash-grid encoder and the
-stereo's slanted-window ZNCC. Each has a pure-torch reference that computes the same function, used
-wherever the extension cannot be built (no compiler, no headers)."""
+``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``), one folder per Python and torch version:
+the fused hash-grid encoder and the stereo's slanted-window ZNCC. Each has a pure-torch reference that
+computes the same function, used wherever the extension cannot be built (no compiler, no headers)."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
+import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
+
+log = logging.getLogger("sparsecraft")
 
 # -O3 -ffp-contract=off: arithmetic rounds as in the torch references (no fused multiply-adds).
 # -fopenmp: at::parallel_for is an OpenMP pragma in the headers and runs serially without it; the
@@ -16,19 +23,57 @@ COMPILE_FLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
 LINK_FLAGS = ("-fopenmp",)
 
 
+def build_directory(name: str) -> Path:
+    """Where extension ``name`` is built: a folder per Python and torch version under
+    ``$TORCH_EXTENSIONS_DIR`` (else torch's default root), because torch reuses a build whose sources and
+    flags are unchanged even when it was compiled against another torch."""
+    import torch
+    from torch.utils import cpp_extension
+
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+    python = f"py{sys.version_info.major}{sys.version_info.minor}"
+    return Path(root) / f"sparsecraft-{python}-torch{torch.__version__}" / name
+
+
+@contextlib.contextmanager
+def exclusive_build(folder: Path) -> Iterator[None]:
+    """Hold an OS lock on ``folder`` while building or loading there; the kernel releases it when the
+    holder dies. torch's own ``lock`` file is not released by a killed build, and the next load then waits
+    for it forever without a word: found under our OS lock, it can only be such a leftover, so it goes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # not a POSIX system: torch's lock file alone
+        yield
+        return
+    with open(folder / "sparsecraft.flock", "a") as guard:
+        fcntl.flock(guard, fcntl.LOCK_EX)
+        leftover = folder / "lock"
+        if leftover.exists():
+            log.warning("removing %s, left by a stopped build (the load would wait on it forever)", leftover)
+            leftover.unlink(missing_ok=True)
+        try:
+            yield
+        finally:
+            fcntl.flock(guard, fcntl.LOCK_UN)
+
+
 @functools.cache
 def load_cpp_extension(name: str, source: Path) -> tuple[ModuleType | None, str]:
     """(the compiled module, "") or (None, why it cannot be built here)."""
     try:
         from torch.utils import cpp_extension
 
-        module = cpp_extension.load(
-            name=name,
-            sources=[str(source)],
-            extra_cflags=list(COMPILE_FLAGS),
-            extra_ldflags=list(LINK_FLAGS),
-            verbose=False,
-        )
+        folder = build_directory(name)
+        with exclusive_build(folder):
+            module = cpp_extension.load(
+                name=name,
+                sources=[str(source)],
+                extra_cflags=list(COMPILE_FLAGS),
+                extra_ldflags=list(LINK_FLAGS),
+                build_directory=str(folder),
+                verbose=False,
+            )
     except Exception as error:  # compiler missing, headers missing, build failure: all mean "not here"
         first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         return None, f"{type(error).__name__}: {first_line}"

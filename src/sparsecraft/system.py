@@ -400,6 +400,10 @@ class SparseCraftSystem(L.LightningModule):
         out = self.render_view(scene, int(batch[0]), background)
         value = psnr_metric(out.rgb, out.gt)
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
+        if scene.masks is not None:
+            # The figure the masked tables report, so its course over training can be read off.
+            mask = scene.masks[int(batch[0])].to(self.device)
+            self.log("val/masked_psnr", float(psnr_metric(out.rgb, out.gt, mask)), on_epoch=True, batch_size=1)
         return out
 
     def test_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:

@@ -1,0 +1,46 @@
+"""The C++ extension loader: a build that was killed must not leave every later run waiting."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+LOAD_PROBE = textwrap.dedent(
+    """
+    import logging, sys
+    from pathlib import Path
+    logging.basicConfig(level=logging.WARNING)
+    from sparsecraft.cpp_extensions import load_cpp_extension
+    module, reason = load_cpp_extension("sparsecraft_lock_probe", Path(sys.argv[1]))
+    print("twice:", module.twice(21) if module else reason)
+    """
+)
+
+SOURCE = """
+#include <torch/extension.h>
+int64_t twice(int64_t x) { return 2 * x; }
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) { m.def("twice", &twice); }
+"""
+
+
+@pytest.mark.slow
+def test_a_lock_left_by_a_killed_build_is_removed_and_the_extension_loads(tmp_path, monkeypatch):
+    from sparsecraft.cpp_extensions import build_directory
+
+    source = tmp_path / "probe.cpp"
+    source.write_text(SOURCE)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
+    folder = build_directory("sparsecraft_lock_probe")
+    folder.mkdir(parents=True)
+    # torch's build lock as a killed build leaves it (it records no owner, so torch alone waits forever).
+    (folder / "lock").touch()
+    done = subprocess.run(
+        [sys.executable, "-c", LOAD_PROBE, str(source)], capture_output=True, text=True, timeout=240
+    )
+    assert done.returncode == 0, done.stderr
+    assert "twice: 42" in done.stdout, done.stdout + done.stderr
+    assert f"removing {folder / 'lock'}" in done.stderr
+    assert not (folder / "lock").exists()
