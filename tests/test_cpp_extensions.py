@@ -29,7 +29,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) { m.def("twice", &twice); }
 @pytest.mark.slow
 def test_a_lock_left_by_a_killed_build_is_removed_and_the_extension_loads(tmp_path, monkeypatch):
     from sparsecraft.cpp_extensions import build_directory
+    from sparsecraft.fields.fused_cpu import fused_load
 
+    if fused_load()[0] is None:
+        pytest.skip(f"no C++ extension builds here: {fused_load()[1]}")
     source = tmp_path / "probe.cpp"
     source.write_text(SOURCE)
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
