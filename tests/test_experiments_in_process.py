@@ -87,6 +87,9 @@ def test_experiment_fits_two_steps_tests_and_exports_in_process(
     datamodule.setup("fit")
     trainer.fit(system, datamodule=datamodule)
     assert trainer.global_step == 2
+    logged = trainer.logged_metrics
+    assert "val/psnr" in logged
+    assert ("val/masked_psnr" in logged) == (datamodule.test_scene.masks is not None)
     assert all(torch.isfinite(p).all() for p in system.parameters())
     trainer.test(system, datamodule=datamodule, verbose=False)
     summary = system.test_summary()
