@@ -403,7 +403,8 @@ class SparseCraftSystem(L.LightningModule):
         if scene.masks is not None:
             # The figure the masked tables report, so its course over training can be read off.
             mask = scene.masks[int(batch[0])].to(self.device)
-            self.log("val/masked_psnr", float(psnr_metric(out.rgb, out.gt, mask)), on_epoch=True, batch_size=1)
+            masked = float(psnr_metric(out.rgb, out.gt, mask))
+            self.log("val/masked_psnr", masked, on_epoch=True, batch_size=1)
         return out
 
     def test_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
