@@ -46,16 +46,14 @@ def exclusive_build(folder: Path) -> Iterator[None]:
     except ImportError:  # not a POSIX system: torch's lock file alone
         yield
         return
+    # Closing the file releases the lock, on every way out of the block.
     with open(folder / "sparsecraft.flock", "a") as guard:
         fcntl.flock(guard, fcntl.LOCK_EX)
         leftover = folder / "lock"
         if leftover.exists():
             log.warning("removing %s, left by a stopped build (the load would wait on it forever)", leftover)
             leftover.unlink(missing_ok=True)
-        try:
-            yield
-        finally:
-            fcntl.flock(guard, fcntl.LOCK_UN)
+        yield
 
 
 @functools.cache

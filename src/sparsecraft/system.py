@@ -396,14 +396,14 @@ class SparseCraftSystem(L.LightningModule):
 
     def validation_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
         scene = self.trainer.datamodule.val_scene
+        index = int(batch[0])
         background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
-        out = self.render_view(scene, int(batch[0]), background)
+        out = self.render_view(scene, index, background)
         value = psnr_metric(out.rgb, out.gt)
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
         if scene.masks is not None:
             # The figure the masked tables report, so its course over training can be read off.
-            mask = scene.masks[int(batch[0])].to(self.device)
-            masked = float(psnr_metric(out.rgb, out.gt, mask))
+            masked = float(psnr_metric(out.rgb, out.gt, scene.masks[index].to(self.device)))
             self.log("val/masked_psnr", masked, on_epoch=True, batch_size=1)
         return out
 
