@@ -363,9 +363,11 @@ class SparseCraftSystem(L.LightningModule):
         return terms
 
     # -------------------------------------------------------- evaluation
-    def render_view(self, scene: Scene, index: int, background: float = 0.0) -> ViewRender:
-        """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, with
-        the datamodule's evaluation target as ``gt`` and the view's file name."""
+    def render_view(self, scene: Scene, index: int) -> ViewRender:
+        """Render view ``index`` of ``scene`` (a Scene on any device) as full images on this device, on
+        the datamodule's evaluation background, with its evaluation target as ``gt`` and the view's name."""
+        datamodule = self.trainer.datamodule
+        background = datamodule.mask_background if datamodule.use_masks else 0.0
         out = self.model.render_camera(
             scene.intrinsics[index],
             scene.scene_to_camera[index],
@@ -382,7 +384,7 @@ class SparseCraftSystem(L.LightningModule):
                 f"{self.trained_steps} (the network diverged); lower system.optimizer.lr"
             )
         out.rgb = out.rgb.clamp(0, 1)
-        out.gt = self.trainer.datamodule.evaluation_target(scene, index).to(self.device)
+        out.gt = datamodule.evaluation_target(scene, index).to(self.device)
         out.name = scene.names[index]
         return out
 
@@ -397,8 +399,7 @@ class SparseCraftSystem(L.LightningModule):
     def validation_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
         scene = self.trainer.datamodule.val_scene
         index = int(batch[0])
-        background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
-        out = self.render_view(scene, index, background)
+        out = self.render_view(scene, index)
         value = psnr_metric(out.rgb, out.gt)
         self.log("val/psnr", float(value), on_epoch=True, batch_size=1)
         if scene.masks is not None:
@@ -412,8 +413,7 @@ class SparseCraftSystem(L.LightningModule):
 
         scene = self.trainer.datamodule.test_scene
         index = int(batch[0])
-        background = self.trainer.datamodule.mask_background if self.trainer.datamodule.use_masks else 0.0
-        out = self.render_view(scene, index, background)
+        out = self.render_view(scene, index)
         mask = None if scene.masks is None else scene.masks[index].to(self.device)
         datamodule = self.trainer.datamodule
         metrics = image_metrics(out.rgb, out.gt, mask=mask, lpips_model=datamodule.lpips_model)
