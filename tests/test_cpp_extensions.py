@@ -36,7 +36,7 @@ def test_a_lock_left_by_a_killed_build_is_removed_and_the_extension_loads(tmp_pa
     source = tmp_path / "probe.cpp"
     source.write_text(SOURCE)
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
-    folder = build_directory("sparsecraft_lock_probe")
+    folder = build_directory("sparsecraft_lock_probe", source)
     folder.mkdir(parents=True)
     # torch's build lock as a killed build leaves it (it records no owner, so torch alone waits forever).
     (folder / "lock").touch()
@@ -47,3 +47,15 @@ def test_a_lock_left_by_a_killed_build_is_removed_and_the_extension_loads(tmp_pa
     assert "twice: 42" in done.stdout, done.stdout + done.stderr
     assert f"removing {folder / 'lock'}" in done.stderr
     assert not (folder / "lock").exists()
+
+
+def test_each_checkout_builds_in_its_own_folder(tmp_path, monkeypatch):
+    """Two clones of the project must not share a build folder: torch's ninja file names the sources by
+    path, so each would rebuild the other's extension whenever the other had loaded last."""
+    from sparsecraft.cpp_extensions import build_directory
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
+    first, second = tmp_path / "clone_a" / "grid.cpp", tmp_path / "clone_b" / "grid.cpp"
+    assert build_directory("grid", first) != build_directory("grid", second)
+    assert build_directory("grid", first) == build_directory("grid", tmp_path / "clone_a" / "." / "grid.cpp")
+    assert build_directory("grid", first).parent.parent == tmp_path / "extensions"

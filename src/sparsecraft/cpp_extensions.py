@@ -1,5 +1,6 @@
 """C++ extensions compiled on first use (``torch.utils.cpp_extension.load``) and cached under
-``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``), one folder per Python and torch version:
+``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``), one folder per Python and torch version
+and source folder:
 the fused hash-grid encoder and the stereo's slanted-window ZNCC. Each has a pure-torch reference that
 computes the same function, used wherever the extension cannot be built (no compiler, no headers)."""
 
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import logging
 import os
 import sys
@@ -23,16 +25,19 @@ COMPILE_FLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
 LINK_FLAGS = ("-fopenmp",)
 
 
-def build_directory(name: str) -> Path:
-    """Where extension ``name`` is built: a folder per Python and torch version under
-    ``$TORCH_EXTENSIONS_DIR`` (else torch's default root), because torch reuses a build whose sources and
-    flags are unchanged even when it was compiled against another torch."""
+def build_directory(name: str, source: Path) -> Path:
+    """Where extension ``name`` compiled from ``source`` is built: a folder per Python and torch version
+    and per folder of the source under ``$TORCH_EXTENSIONS_DIR`` (else torch's default root). torch reuses
+    a build whose sources and flags are unchanged even when it was compiled against another torch; and
+    its ninja file names the sources by path, so two checkouts sharing a folder rebuilt each other's
+    extension on every switch (35-70 s each time)."""
     import torch
     from torch.utils import cpp_extension
 
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
     python = f"py{sys.version_info.major}{sys.version_info.minor}"
-    return Path(root) / f"sparsecraft-{python}-torch{torch.__version__}" / name
+    checkout = hashlib.sha1(str(Path(source).resolve().parent).encode()).hexdigest()[:10]
+    return Path(root) / f"sparsecraft-{python}-torch{torch.__version__}-{checkout}" / name
 
 
 @contextlib.contextmanager
@@ -62,7 +67,7 @@ def load_cpp_extension(name: str, source: Path) -> tuple[ModuleType | None, str]
     try:
         from torch.utils import cpp_extension
 
-        folder = build_directory(name)
+        folder = build_directory(name, source)
         with exclusive_build(folder):
             module = cpp_extension.load(
                 name=name,
