@@ -253,3 +253,20 @@ def test_a_view_spec_may_be_a_count_a_list_or_a_name():
         overlaid(["+experiment=colmap_custom", "data.root=x", "data.views=coverage:3"]).data.views
         == "coverage:3"
     )
+
+
+def test_the_plain_experiment_is_composed_once_per_process_and_read_only():
+    """The preset's rescaling and the value check share one composition of the group choices."""
+    from omegaconf.errors import ReadonlyConfigError
+
+    from sparsecraft.run import plain_experiment
+
+    choices = ("+experiment=dtu_nvs_3view",)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        fresh = compose(config_name="config", overrides=list(choices))
+        first = plain_experiment(choices)
+        assert plain_experiment(choices) is first
+    assert OmegaConf.to_yaml(first) == OmegaConf.to_yaml(fresh)
+    assert first.trainer.max_steps == 4000
+    with pytest.raises(ReadonlyConfigError):
+        first.trainer.max_steps = 1

@@ -7,6 +7,7 @@ non-zero exit status here, and nowhere else.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -254,17 +255,26 @@ def print_summary(metrics: dict, output_dir: Path) -> None:
     console.print(f"viewer:      python -m sparsecraft.view {output_dir}")
 
 
-def train(cfg: DictConfig) -> dict:
+@functools.lru_cache(maxsize=16)
+def plain_experiment(group_choices: tuple[str, ...]) -> DictConfig:
+    """The config ``group_choices`` compose without overlays or values (read-only). Both the preset's
+    rescaling and the value check need it, and a Hydra composition costs ~0.25 s on a CPU; cached for the
+    process, since the config files do not change under a run (or a sweep's jobs)."""
     from hydra import compose
+
+    composed = compose(config_name="config", overrides=list(group_choices))
+    OmegaConf.set_readonly(composed, True)
+    return composed
+
+
+def train(cfg: DictConfig) -> dict:
     from hydra.core.hydra_config import HydraConfig
 
     hydra_config = HydraConfig.get()
     choices = dict(hydra_config.runtime.choices)
     task = list(hydra_config.overrides.task)
-    cfg = apply_overlays(
-        cfg, choices, task, lambda overrides: compose(config_name="config", overrides=overrides)
-    )
-    check_values(cfg, compose(config_name="config", overrides=plain_group_choices(task, set(choices))))
+    cfg = apply_overlays(cfg, choices, task, lambda overrides: plain_experiment(tuple(overrides)))
+    check_values(cfg, plain_experiment(tuple(plain_group_choices(task, set(choices)))))
     with cpu_threads(cfg.get("num_threads")), RunProgress(run_stages(cfg)):
         log.info("torch CPU threads: %d", torch.get_num_threads())
         return _train(cfg, hydra_config)
