@@ -36,8 +36,8 @@ def build_directory(name: str, source: Path) -> Path:
 
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
     python = f"py{sys.version_info.major}{sys.version_info.minor}"
-    checkout = hashlib.sha1(str(Path(source).resolve().parent).encode()).hexdigest()[:10]
-    return Path(root) / f"sparsecraft-{python}-torch{torch.__version__}-{checkout}" / name
+    source_folder = hashlib.sha1(str(Path(source).resolve().parent).encode()).hexdigest()[:10]
+    return Path(root) / f"sparsecraft-{python}-torch{torch.__version__}-{source_folder}" / name
 
 
 @contextlib.contextmanager

@@ -411,11 +411,11 @@ class SparseCraftSystem(L.LightningModule):
     def test_step(self, batch: torch.Tensor, batch_idx: int) -> ViewRender:
         from sparsecraft.eval.image_metrics import image_metrics
 
-        scene = self.trainer.datamodule.test_scene
+        datamodule = self.trainer.datamodule
+        scene = datamodule.test_scene
         index = int(batch[0])
         out = self.render_view(scene, index)
         mask = None if scene.masks is None else scene.masks[index].to(self.device)
-        datamodule = self.trainer.datamodule
         metrics = image_metrics(out.rgb, out.gt, mask=mask, lpips_model=datamodule.lpips_model)
         if datamodule.lpips_model is None:
             metrics["lpips_unavailable"] = datamodule.lpips_unavailable
