@@ -153,6 +153,25 @@ def test_forward_shapes_and_feature_layout():
     torch.testing.assert_close(field.sdf(points), sdf)
 
 
+@pytest.mark.parametrize("n_full", [0, 7, 30])
+def test_mlp_leading_rows_are_the_full_forward_and_the_rest_its_first_channel(n_full):
+    torch.manual_seed(4)
+    mlp = MLP(11, 5, hidden_dim=16, n_hidden_layers=2, activation="softplus", weight_norm=True,
+              sphere_init=0.5).double()  # fmt: skip
+    x = torch.randn(30, 11, dtype=torch.float64, requires_grad=True)
+    full, channel_0 = mlp.forward_leading_rows(x, n_full)
+    reference = mlp(x)
+    assert full.shape == (n_full, 5) and channel_0.shape == (30 - n_full,)
+    torch.testing.assert_close(full, reference[:n_full])
+    torch.testing.assert_close(channel_0, reference[n_full:, 0])
+    # The gradients agree too: the split is the same function of the weights and inputs.
+    weights = torch.randn(n_full, 5, dtype=torch.float64)
+    split_grad = torch.autograd.grad((full * weights).sum() + channel_0.sum(), x)[0]
+    reference_loss = (reference[:n_full] * weights).sum() + reference[n_full:, 0].sum()
+    reference_grad = torch.autograd.grad(reference_loss, x)[0]
+    torch.testing.assert_close(split_grad, reference_grad)
+
+
 def test_sphere_init_wide_relu_limit_is_the_sphere_sdf():
     """With many ReLU units the geometric init converges to |x| - 0.5R (hidden-unit noise ~ 1.5/sqrt(h))."""
     torch.manual_seed(3)

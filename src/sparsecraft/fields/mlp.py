@@ -114,6 +114,21 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
 
+    def forward_leading_rows(self, x: torch.Tensor, n_full: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (P, in_dim) -> (all outputs of the first ``n_full`` rows (n_full, out_dim), output channel
+        0 of the other rows (P - n_full,)).
+
+        The last layer of the other rows is a matrix-vector product: where only channel 0 is needed
+        (the SDF at finite-difference offsets, six rows of every seven) the full last layer was a
+        (P, hidden) x (hidden, out) product whose other columns were thrown away.
+        """
+        hidden = self.layers[:-1](x)
+        last = self.layers[-1]
+        weight, bias = last.weight, last.bias  # computed once: with weight norm each read is g v / |v|
+        full = nn.functional.linear(hidden[:n_full], weight, bias)
+        channel_0 = hidden[n_full:] @ weight[0] + bias[0]
+        return full, channel_0
+
 
 def _kaiming_init(linear: nn.Linear) -> None:
     nn.init.kaiming_uniform_(linear.weight, nonlinearity="relu")

@@ -144,16 +144,22 @@ class SDFField(nn.Module):
 
     def _network(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points: (P, 3) -> (MLP output (P, feature_dim), points / R (P, 3))."""
+        mlp_input, normalised = self._mlp_input(points)
+        return self.mlp(mlp_input), normalised
+
+    def _mlp_input(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """points: (P, 3) -> (MLP input (P, 3 + L*F or L*F), points / R (P, 3))."""
         normalised = points / self.radius  # [-1, 1]
         # The grid is only defined on [0, 1]^3; the xyz channel carries the position outside the cube.
         grid_input = (0.5 * normalised + 0.5).clamp(0.0, 1.0)
         encoded = self.encoding(grid_input).to(points.dtype)
         mlp_input = torch.cat([normalised, encoded], dim=-1) if self.include_xyz else encoded
-        return self.mlp(mlp_input), normalised
+        return mlp_input, normalised
 
     def sdf(self, points: torch.Tensor) -> torch.Tensor:
-        """points: (P, 3) -> sdf (P,)."""
-        return self.forward(points)[0]
+        """points: (P, 3) -> sdf (P,), without the feature channels (occupancy updates, mesh export)."""
+        mlp_input, _ = self._mlp_input(points)
+        return self.radius * self.mlp.forward_leading_rows(mlp_input, 0)[1]
 
     def sdf_gradient_feature(
         self, points: torch.Tensor, fd_eps: float | None = None, create_graph: bool | None = None
@@ -181,12 +187,12 @@ class SDFField(nn.Module):
         steps = torch.cat([axis_steps, -axis_steps], dim=0)  # (6, 3): +x +y +z -x -y -z
         offset_points = (points[None, :, :] + steps[:, None, :]).clamp(-self.radius, self.radius)  # (6, P, 3)
         batch = torch.cat([points, offset_points.reshape(-1, 3)], dim=0)  # (7P, 3)
-        # Only the centres need the feature: building it for the 6 offsets too was a (7P, F) copy.
-        out_all, normalised_all = self._network(batch)
-        sdf_all = self.radius * out_all[:, 0]
-        sdf = sdf_all[:n_points]
-        feature = torch.cat([out_all[:n_points], normalised_all[:n_points]], dim=-1)
-        offset_sdf = sdf_all[n_points:].reshape(2, 3, n_points)  # (sign, axis, P)
+        # Only the centres need the feature channels; the 6 offsets need the SDF alone.
+        mlp_input, normalised_all = self._mlp_input(batch)
+        out, offset_channel_0 = self.mlp.forward_leading_rows(mlp_input, n_points)
+        sdf = self.radius * out[:, 0]
+        feature = torch.cat([out, normalised_all[:n_points]], dim=-1)
+        offset_sdf = (self.radius * offset_channel_0).reshape(2, 3, n_points)  # (sign, axis, P)
         axis_coordinates = offset_points.reshape(2, 3, n_points, 3).diagonal(dim1=1, dim2=3)  # (2, P, 3)
         spacing = (axis_coordinates[0] - axis_coordinates[1]).clamp_min(1e-12)  # (P, 3)
         gradient = (offset_sdf[0] - offset_sdf[1]).t() / spacing
