@@ -89,19 +89,6 @@ def test_cues_on_spot_have_a_sub_millimetre_median_error(spot_score, split):
     assert spot_score(split)["accuracy_median"] <= 1.0
 
 
-@pytest.mark.parametrize(
-    "split",
-    [
-        "dtu_recon_set0",
-        pytest.param(
-            "dtu_nvs_3",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="issue 10's 4.0 mm bound is not met on the wide NVS views yet (5.4 mm measured: "
-                "ground-disc noise above the crop plane and single-view surface; experiments/results/mvs.md)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("split", ["dtu_recon_set0", "dtu_nvs_3"])
 def test_cues_on_spot_have_a_visible_chamfer_under_4mm(spot_score, split):
     assert spot_score(split)["chamfer"] <= 4.0

@@ -114,7 +114,8 @@ def test_slanted_window_ncc_is_a_correlation_on_flat_sources():
 def test_patchmatch_recovers_planes_at_wide_baselines(normal):
     # 35 degrees between the outer views, as on the DTU novel-view-synthesis sets.
     scene = render_plane_scene(normal, azimuths=(-17.5, 0.0, 17.5))
-    cues = extract_cues(scene, None, PatchMatchConfig(min_points=500, num_threads=1))
+    # The stereo alone: the dominant-plane snap would put every point of this one-plane scene on its plane.
+    cues = extract_cues(scene, None, PatchMatchConfig(min_points=500, num_threads=1, plane_snap_px=None))
     errors = plane_cloud_errors(scene, cues, normal)
     assert len(cues) > 5000
     assert errors["distance_median"] < 0.002 and errors["distance_p90"] < 0.006

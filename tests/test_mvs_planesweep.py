@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from analytic_scenes import plane_cloud_errors, render_plane_scene
 from sparsecraft.mvs import PlaneSweepConfig, extract_cues
 from sparsecraft.mvs.dense import box_filter, select_sources, sphere_depth_range
-from sparsecraft.mvs.fusion import fuse_depth_maps, voxel_merge
+from sparsecraft.mvs.fusion import dominant_plane, fuse_depth_maps, snap_to_dominant_plane, voxel_merge
 from sparsecraft.mvs.normals import backproject_depth, normals_from_depth, smooth_depth
 from sparsecraft.scene.cameras import CameraViews, intrinsics_matrix, invert_rigid, look_at, pixel_grid
 
@@ -198,3 +198,60 @@ def test_planesweep_on_the_synthetic_scene(primitives_scene):
     assert metrics["colour_vs_albedo"] <= metrics["shading_gap"] + 0.02
     assert cues.points.dtype == torch.float32 and cues.points.norm(dim=-1).max() <= 1.0
     assert torch.allclose(cues.normals.norm(dim=-1), torch.ones(len(cues)), atol=1e-4)
+
+
+def noisy_ground_and_ball(
+    ground_points: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A disc on the plane z = -0.5 with depth noise of 0.002 (normals tilted by the noise) and a ball of
+    radius 0.3 above it: points (M, 3) and normals (M, 3), the ground first."""
+    disc = torch.rand(ground_points, 2, generator=generator) * 1.2 - 0.6
+    noise = 0.002 * torch.randn(ground_points, generator=generator)
+    ground = torch.cat([disc, (-0.5 + noise)[:, None]], dim=-1)
+    ground_normals = F.normalize(
+        torch.randn(ground_points, 3, generator=generator) * 0.1 + torch.tensor([0, 0, 1.0]), dim=-1
+    )
+    directions = F.normalize(torch.randn(3000, 3, generator=generator), dim=-1)
+    ball = 0.3 * directions + torch.tensor([0.0, 0.0, 0.0])
+    return torch.cat([ground, ball]), torch.cat([ground_normals, directions])
+
+
+def test_dominant_plane_finds_the_ground_under_noise():
+    points, _ = noisy_ground_and_ball(4000, torch.Generator().manual_seed(0))
+    normal, offset, inliers = dominant_plane(points, tolerance=0.006)
+    assert abs(abs(float(normal[2])) - 1.0) < 1e-3
+    assert abs(float(offset * normal[2].sign()) - 0.5) < 5e-4
+    assert int(inliers[:4000].sum()) > 3950 and int(inliers[4000:].sum()) == 0
+
+
+def test_snap_puts_the_ground_on_its_plane_and_leaves_the_object():
+    points, normals = noisy_ground_and_ball(4000, torch.Generator().manual_seed(1))
+    flipped = normals.clone()
+    flipped[:10] *= -1  # normals facing down keep facing down
+    snapped_points, snapped_normals, count = snap_to_dominant_plane(points, flipped, 0.006, min_share=0.15)
+    assert count > 3950
+    ground = (points[:4000, 2] + 0.5).abs() < 0.005  # clear of the tolerance, whatever the fit
+    assert (snapped_points[:4000][ground, 2] + 0.5).abs().max() < 2e-4
+    assert torch.equal(snapped_points[4000:], points[4000:]) and torch.equal(
+        snapped_normals[4000:], normals[4000:]
+    )
+    torch.testing.assert_close(
+        snapped_normals[10:4000][ground[10:]],
+        torch.tensor([[0.0, 0.0, 1.0]]).expand(int(ground[10:].sum()), 3),
+        atol=1e-3,
+        rtol=0,
+    )
+    assert (snapped_normals[:10, 2] < -0.999).all()
+    # No plane holds 15% of a ball's points: nothing moves.
+    ball, ball_normals = points[4000:], normals[4000:]
+    unchanged, _, none = snap_to_dominant_plane(ball, ball_normals, 0.006, min_share=0.15)
+    assert none == 0 and torch.equal(unchanged, ball)
+
+
+def test_a_plane_through_the_object_is_not_snapped():
+    """A floor with the ball sunk half into it: the points off the plane lie on both sides, so it is no
+    support and nothing moves, however many points it holds."""
+    points, normals = noisy_ground_and_ball(4000, torch.Generator().manual_seed(2))
+    points[4000:, 2] -= 0.5  # the ball's centre on the floor
+    unchanged, _, count = snap_to_dominant_plane(points, normals, 0.006, min_share=0.15)
+    assert count == 0 and torch.equal(unchanged, points)

@@ -42,6 +42,14 @@ class DenseStereoConfig(BackendConfig):
         (``min_texture_std``). top_k: sources averaged per pixel, the best ones (each backend caps it).
     sigma_colour: bilateral weighting of the slanted-window ZNCC (``reference_windows``) by intensity
         difference to the centre pixel (intensities in [0, 1]; None or 0: only the Gaussian spatial weight).
+    plane_snap_px: points within this many (median) pixel footprints of the fused cloud's dominant plane
+        are projected onto it (normals too), when that plane holds at least ``plane_min_share`` of the
+        points and ``plane_support_share`` of the others lie on one side of it, i.e. it is what the
+        object stands on (``sparsecraft.mvs.fusion.snap_to_dominant_plane``); None or 0: off. The
+        stereo's depth noise on that ground is about a pixel footprint (0.9 mm on spot_dtu at 400x300):
+        the points it put above the ground counted against the object there, and snapping within 1.5 px
+        took the cloud's visible Chamfer from 5.37 to 3.81 mm (views 25,22,28) and from 3.81 to 2.14 mm
+        (23,24,33); 0.75 / 1.0 / 2.0 px gave 4.14 / 3.98 / 3.74 and 2.75 / 2.43 / 2.08 mm.
     use_masks: restrict to the scene's masks.
     device: torch device; None uses the scene images' device.
     num_threads: torch CPU threads while the backend runs; None: torch's setting capped to the cores idle
@@ -57,6 +65,9 @@ class DenseStereoConfig(BackendConfig):
     window: int = 7
     top_k: int = 2
     sigma_colour: float | None = 0.2
+    plane_snap_px: float | None = 1.5
+    plane_min_share: float = 0.15
+    plane_support_share: float = 0.9
     use_masks: bool = False
     device: str | None = None
     num_threads: int | None = None
@@ -375,7 +386,7 @@ def fused_cloud(
     """A dense backend's result: the depth maps of ``views`` fused with ``cfg``'s consistency settings
     (arguments as in ``sparsecraft.mvs.fusion.fuse_depth_maps``). Returns points, normals, colours (M, 3)
     on the CPU, info (``info`` plus valid pixel counts, voxel size, fusion time), depth and valid."""
-    from sparsecraft.mvs.fusion import fuse_depth_maps
+    from sparsecraft.mvs.fusion import fuse_depth_maps, median_footprint, snap_to_dominant_plane
 
     started = time.perf_counter()
     height, width = depth.shape[1:]
@@ -385,14 +396,21 @@ def fused_cloud(
         max_reproj_px=cfg.max_reproj_px, max_relative_depth=cfg.max_relative_depth,
         min_consistent=cfg.min_consistent, voxel_size=cfg.voxel_size,
     )  # fmt: skip
+    points, point_normals, snapped = fused["points"], fused["normals"], 0
+    if cfg.plane_snap_px:
+        tolerance = cfg.plane_snap_px * float(median_footprint(depth, valid, views.intrinsics))
+        points, point_normals, snapped = snap_to_dominant_plane(
+            points, point_normals, tolerance, cfg.plane_min_share, cfg.plane_support_share
+        )
     return {
-        "points": fused["points"].cpu(),
-        "normals": fused["normals"].cpu(),
+        "points": points.cpu(),
+        "normals": point_normals.cpu(),
         "colours": fused["colours"].cpu(),
         "info": {
             "valid_pixels": [int(v.sum()) for v in valid],
             **info,
             "voxel_size": fused["voxel_size"],
+            "plane_snapped_points": snapped,
             "fusion_seconds": round(time.perf_counter() - started, 3),
         },
         "depth": depth,

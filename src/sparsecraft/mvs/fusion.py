@@ -176,3 +176,79 @@ def voxel_merge(
     merged_normals = mean(normals)
     merged_normals = merged_normals / merged_normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return mean(points), merged_normals, mean(colours), total
+
+
+def dominant_plane(
+    points: torch.Tensor, tolerance: float, iterations: int = 1024, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The plane most points of a cloud lie on: RANSAC over ``iterations`` random point triples, the
+    winner refined twice by least squares over its inliers.
+
+    points: (M, 3), M >= 3. Returns (unit normal (3,), offset (), inliers (M,) bool), where
+    ``|points @ normal + offset| < tolerance`` marks the inliers.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    triples = points[torch.randint(points.shape[0], (iterations, 3), generator=generator).to(points.device)]
+    normals = torch.linalg.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    length = normals.norm(dim=-1)
+    proper = length > 1e-12
+    if not proper.any():  # every triple collinear: the cloud is a line or a point
+        return (
+            torch.zeros(3, dtype=points.dtype),
+            torch.zeros((), dtype=points.dtype),
+            points[:, 0] != points[:, 0],
+        )
+    normals = normals[proper] / length[proper, None]
+    offsets = -(normals * triples[proper, 0]).sum(dim=-1)
+    # Counted in slices of candidates: (candidates, M) distances at once would be 1024 x M floats.
+    counts = torch.cat(
+        [
+            ((points @ normal_slice.T + offset_slice).abs() < tolerance).sum(dim=0)
+            for normal_slice, offset_slice in zip(normals.split(64), offsets.split(64), strict=True)
+        ]
+    )
+    best = int(counts.argmax())
+    normal, offset = normals[best], offsets[best]
+    inliers = (points @ normal + offset).abs() < tolerance
+    for _ in range(2):
+        if int(inliers.sum()) < 3:
+            break
+        centre = points[inliers].mean(dim=0)
+        normal = torch.linalg.svd(points[inliers] - centre, full_matrices=False).Vh[-1]
+        offset = -(normal @ centre)
+        inliers = (points @ normal + offset).abs() < tolerance
+    return normal, offset, inliers
+
+
+def snap_to_dominant_plane(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    tolerance: float,
+    min_share: float,
+    support_share: float = 0.9,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Project the points within ``tolerance`` of the cloud's dominant plane onto it, their normals set to
+    the plane's (on the side each normal faced), when that plane is the support of the rest: it holds at
+    least ``min_share`` of the points and at least ``support_share`` of the others lie on one side of it.
+    That is the table or ground an object stands on, whose stereo depth noise would otherwise leave
+    points above and below it; a plane through the object (a wall, a facade) is left alone. Points
+    farther than ``tolerance`` are untouched, so no point moves by more.
+
+    points, normals: (M, 3). Returns (points, normals, number of points snapped).
+    """
+    if points.shape[0] < 3 or not tolerance > 0:
+        return points, normals, 0
+    normal, offset, inliers = dominant_plane(points, tolerance, seed=seed)
+    snapped = int(inliers.sum())
+    if snapped < 3 or snapped < min_share * points.shape[0]:
+        return points, normals, 0
+    above = float(((points[~inliers] @ normal + offset) > 0).float().mean()) if snapped < len(points) else 1.0
+    if max(above, 1.0 - above) < support_share:
+        return points, normals, 0
+    distance = points[inliers] @ normal + offset
+    points, normals = points.clone(), normals.clone()
+    points[inliers] -= distance[:, None] * normal
+    side = torch.where(normals[inliers] @ normal < 0, -1.0, 1.0).to(normals.dtype)
+    normals[inliers] = side[:, None] * normal
+    return points, normals, snapped
