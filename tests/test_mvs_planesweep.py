@@ -255,3 +255,12 @@ def test_a_plane_through_the_object_is_not_snapped():
     points[4000:, 2] -= 0.5  # the ball's centre on the floor
     unchanged, _, count = snap_to_dominant_plane(points, normals, 0.006, min_share=0.15)
     assert count == 0 and torch.equal(unchanged, points)
+
+
+def test_a_cloud_on_a_line_has_no_plane_to_snap_to():
+    points = torch.zeros(50, 3)
+    points[:, 0] = torch.linspace(-0.5, 0.5, 50)
+    normal, _, inliers = dominant_plane(points, tolerance=0.01)
+    assert not inliers.any() and torch.equal(normal, torch.zeros(3))
+    unchanged, _, count = snap_to_dominant_plane(points, torch.ones(50, 3), 0.01, min_share=0.15)
+    assert count == 0 and torch.equal(unchanged, points)

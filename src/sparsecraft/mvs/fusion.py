@@ -185,19 +185,17 @@ def dominant_plane(
     winner refined twice by least squares over its inliers.
 
     points: (M, 3), M >= 3. Returns (unit normal (3,), offset (), inliers (M,) bool), where
-    ``|points @ normal + offset| < tolerance`` marks the inliers.
+    ``|points @ normal + offset| < tolerance`` marks the inliers (none, and a zero normal, when every
+    drawn triple is collinear).
     """
     generator = torch.Generator().manual_seed(seed)
     triples = points[torch.randint(points.shape[0], (iterations, 3), generator=generator).to(points.device)]
     normals = torch.linalg.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
     length = normals.norm(dim=-1)
     proper = length > 1e-12
-    if not proper.any():  # every triple collinear: the cloud is a line or a point
-        return (
-            torch.zeros(3, dtype=points.dtype),
-            torch.zeros((), dtype=points.dtype),
-            points[:, 0] != points[:, 0],
-        )
+    if not proper.any():  # every triple collinear: the cloud is a line or a point, no plane and no inlier
+        zeros = torch.zeros(3, dtype=points.dtype, device=points.device)
+        return zeros, zeros[0], torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
     normals = normals[proper] / length[proper, None]
     offsets = -(normals * triples[proper, 0]).sum(dim=-1)
     # Counted in slices of candidates: (candidates, M) distances at once would be 1024 x M floats.
