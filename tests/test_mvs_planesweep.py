@@ -212,7 +212,7 @@ def noisy_ground_and_ball(
         torch.randn(ground_points, 3, generator=generator) * 0.1 + torch.tensor([0, 0, 1.0]), dim=-1
     )
     directions = F.normalize(torch.randn(3000, 3, generator=generator), dim=-1)
-    ball = 0.3 * directions + torch.tensor([0.0, 0.0, 0.0])
+    ball = 0.3 * directions  # centred on the origin, 0.2 above the ground
     return torch.cat([ground, ball]), torch.cat([ground_normals, directions])
 
 
