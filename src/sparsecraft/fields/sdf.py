@@ -139,13 +139,9 @@ class SDFField(nn.Module):
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points: (P, 3) scene frame -> (sdf (P,) in scene units, feature (P, feature_dim + 3))."""
-        out, normalised = self._network(points)
-        return self.radius * out[:, 0], torch.cat([out, normalised], dim=-1)
-
-    def _network(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """points: (P, 3) -> (MLP output (P, feature_dim), points / R (P, 3))."""
         mlp_input, normalised = self._mlp_input(points)
-        return self.mlp(mlp_input), normalised
+        out = self.mlp(mlp_input)
+        return self.radius * out[:, 0], torch.cat([out, normalised], dim=-1)
 
     def _mlp_input(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points: (P, 3) -> (MLP input (P, 3 + L*F or L*F), points / R (P, 3))."""

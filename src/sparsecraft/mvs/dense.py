@@ -386,7 +386,7 @@ def fused_cloud(
     """A dense backend's result: the depth maps of ``views`` fused with ``cfg``'s consistency settings
     (arguments as in ``sparsecraft.mvs.fusion.fuse_depth_maps``). Returns points, normals, colours (M, 3)
     on the CPU, info (``info`` plus valid pixel counts, voxel size, fusion time), depth and valid."""
-    from sparsecraft.mvs.fusion import fuse_depth_maps, median_footprint, snap_to_dominant_plane
+    from sparsecraft.mvs.fusion import fuse_depth_maps, snap_to_dominant_plane
 
     started = time.perf_counter()
     height, width = depth.shape[1:]
@@ -398,7 +398,7 @@ def fused_cloud(
     )  # fmt: skip
     points, point_normals, snapped = fused["points"], fused["normals"], 0
     if cfg.plane_snap_px:
-        tolerance = cfg.plane_snap_px * float(median_footprint(depth, valid, views.intrinsics))
+        tolerance = cfg.plane_snap_px * fused["footprint"]
         points, point_normals, snapped = snap_to_dominant_plane(
             points, point_normals, tolerance, cfg.plane_min_share, cfg.plane_support_share
         )

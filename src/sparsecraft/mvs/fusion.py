@@ -55,7 +55,7 @@ def fuse_depth_maps(
     images: (N, H, W, 3) in [0, 1]; cameras: the N views as tensors, intrinsics (N, 3, 3) and
     scene_to_camera (N, 4, 4), of the depth maps' size.
     Returns dict with points, normals, colours (M, 3) float32, num_views (M,) the number of views that
-    agreed on each point, and voxel_size used.
+    agreed on each point, voxel_size used, and footprint, the median pixel footprint (``median_footprint``).
     """
     num_views, height, width = depth.shape
     dtype = torch.float32
@@ -122,13 +122,15 @@ def fuse_depth_maps(
             "colours": empty,
             "num_views": empty[:, 0],
             "voxel_size": 0.0,
+            "footprint": 0.0,
         }
     points = torch.cat(all_points)
     normals_out = torch.cat(all_normals)
     colours = torch.cat(all_colours)
     counts = torch.cat(all_counts)
+    footprint = float(median_footprint(depth, valid, intrinsics))
     if voxel_size is None:
-        voxel_size = 0.5 * float(median_footprint(depth, valid, intrinsics))
+        voxel_size = 0.5 * footprint
     if voxel_size > 0 and len(points) > 0:
         points, normals_out, colours, counts = voxel_merge(points, normals_out, colours, counts, voxel_size)
     return {
@@ -137,6 +139,7 @@ def fuse_depth_maps(
         "colours": colours,
         "num_views": counts,
         "voxel_size": voxel_size,
+        "footprint": footprint,
     }
 
 
