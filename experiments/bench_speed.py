@@ -3,6 +3,7 @@
     python experiments/bench_speed.py            # everything (about 22 minutes on 2 idle cores)
     python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval | view
     python experiments/bench_speed.py preset     # the two preset=cpu runs on dtu_scan24 (~27 minutes)
+    python experiments/bench_speed.py fitted     # the official network's view of a trained scene (~5 min)
 
 Sections:
 - encoder: hash-grid forward + backward (M points/s), pure torch against the fused C++ encoder, at the
@@ -23,6 +24,9 @@ Sections:
   the evaluation's last changes against today, side by side;
 - preset (not in the default set, ~27 minutes): ``+experiment=dtu_3view preset=cpu`` and
   ``+experiment=dtu_nvs_3view preset=cpu`` on ``../shared/data/dtu_scan24``, cues computed in the run.
+- fitted (not in the default set; it runs the second preset run first where that is missing): the
+  official DTU network with its SDF fitted to that preset run's trained SDF and its sharpness: one
+  400x300 test view of dtu_scan24, FITTED_BASELINE_COMMIT against today, side by side.
 
 Threads: 2 everywhere (``num_threads=2``), so that rows compare like with like; run it on an idle
 machine. Results: ``experiments/results/speed.json`` and ``speed.md``.
@@ -289,6 +293,158 @@ def bench_view() -> list[dict]:
     return rows
 
 
+# The "fitted" section: the official DTU network (+experiment=dtu_nvs_3view without the preset) whose SDF
+# is fitted to the SDF of the preset section's trained dtu_scan24 run, so that its test view shades the
+# samples of a trained real scene (training the official network itself takes hours here). Its
+# baseline is the last commit before the encoder's prefetching and the per-wave sample lists.
+FITTED_BASELINE_COMMIT = "62d64ed"
+FITTED_TEACHER = "dtu_nvs_3view"
+FIT_STEPS = 400
+FIT_POINTS = 65536
+
+
+def fit_official_to_run(run_dir: Path, out: Path) -> dict:
+    """Fit the official network's SDF to the SDF of the trained run in ``run_dir`` (L1 on points: a
+    quarter uniform in the cube, the rest in the run's occupied grid cells), copy its sharpness, estimate
+    the occupancy grid as the warm-up does, and save the state dict to ``out``. Returns the fit's
+    figures: steps, seconds, and the L1 error on fresh points in the teacher's occupied cells."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from sparsecraft.config import CONFIG_DIR
+    from sparsecraft.export.__main__ import load_model
+
+    teacher, _ = load_model(run_dir, run_dir / "checkpoints" / "last.ckpt")
+    with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"+experiment={FITTED_TEACHER}", "mvs=none"])
+    torch.manual_seed(0)
+    student = instantiate(cfg.model)
+    levels = student.sdf_field.encoding.n_levels
+    student.set_progress(
+        levels, student.background_field.encoding.n_levels, student.sdf_field.progressive_fd_eps(levels)
+    )
+    optimizer = torch.optim.Adam(student.sdf_field.parameters(), lr=1e-2, betas=(0.9, 0.99), eps=1e-15)
+    generator = torch.Generator().manual_seed(0)
+    occupied = torch.nonzero(teacher.occupancy_grid.binary.reshape(-1)).squeeze(1)
+
+    def points(n_near: int, n_uniform: int) -> torch.Tensor:
+        cells = occupied[torch.randint(len(occupied), (n_near,), generator=generator)]
+        near = teacher.occupancy_grid.random_points_in_cells(cells, generator=generator)
+        uniform = torch.rand(n_uniform, 3, generator=generator) * 2.0 - 1.0
+        return torch.cat([near, uniform]) * teacher.radius
+
+    started = time.perf_counter()
+    for _ in range(FIT_STEPS):
+        batch = points(FIT_POINTS * 3 // 4, FIT_POINTS // 4)
+        with torch.no_grad():
+            target = teacher.sdf_field.sdf(batch)
+        loss = (student.sdf_field.sdf(batch) - target).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    seconds = time.perf_counter() - started
+    with torch.no_grad():
+        check = points(FIT_POINTS, 0)
+        near_error = float((student.sdf_field.sdf(check) - teacher.sdf_field.sdf(check)).abs().mean())
+        student.variance.copy_(teacher.variance)
+        for _ in range(4):
+            student.update_occupancy(warmup=True, generator=torch.Generator().manual_seed(0))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(student.state_dict(), out)
+    return {
+        "fit_steps": FIT_STEPS,
+        "fit_s": round(seconds, 1),
+        "near_surface_l1": round(near_error, 5),
+        "teacher_inv_s": round(float(teacher.inv_s), 1),
+        "occupied_fraction": round(student.occupancy_grid.occupied_fraction(), 4),
+    }
+
+
+# Run in a subprocess on a source tree (PYTHONPATH), as VIEW_SCRIPT: argv = threads, run dir of the
+# teacher, fitted state dict, experiment, repetitions. Prints the seconds of each repetition and, for
+# the fitted network and the teacher, the share of pixels with opacity above 0.5 and their depths.
+FITTED_VIEW_SCRIPT = """
+import json, sys, time
+from pathlib import Path
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from sparsecraft.config import CONFIG_DIR
+from sparsecraft.export.__main__ import load_model
+from sparsecraft.mvs.dense import resized_intrinsics
+from sparsecraft.scene.cameras import image_rays
+
+torch.set_num_threads(int(sys.argv[1]))
+run_dir = Path(sys.argv[2])
+with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+    cfg = compose("config", overrides=["+experiment=" + sys.argv[4], "mvs=none"])
+model = instantiate(cfg.model)
+model.load_state_dict(torch.load(sys.argv[3]))
+levels, background_levels = model.sdf_field.encoding.n_levels, model.background_field.encoding.n_levels
+model.set_progress(levels, background_levels, model.sdf_field.progressive_fd_eps(levels))
+model.eval()
+datamodule = instantiate(OmegaConf.load(run_dir / "config.yaml").data, cues=None)
+datamodule.setup("test")
+scene = datamodule.test_scene
+intrinsics = resized_intrinsics(scene.intrinsics[0], (300, 400), (scene.height, scene.width))
+origins, directions = image_rays(intrinsics, scene.scene_to_camera[0], 300, 400)
+seconds = []
+for _ in range(int(sys.argv[5])):
+    started = time.perf_counter()
+    view = model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
+    seconds.append(time.perf_counter() - started)
+teacher, _ = load_model(run_dir, run_dir / "checkpoints" / "last.ckpt")
+reference = teacher.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
+both = (view.opacity > 0.5) & (reference.opacity > 0.5)
+result = {
+    "seconds": seconds,
+    "opaque_share": float((view.opacity > 0.5).float().mean()),
+    "teacher_opaque_share": float((reference.opacity > 0.5).float().mean()),
+    "depth_median_abs_diff": float((view.depth - reference.depth)[both].abs().median()),
+}
+print("FITTED_RESULT " + json.dumps(result))
+"""
+FITTED_REPETITIONS = 2
+
+
+def fitted_view(tree: Path, run_dir: Path, state: Path) -> dict:
+    """FITTED_VIEW_SCRIPT's result on the sources of ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
+    command = [sys.executable, "-c", FITTED_VIEW_SCRIPT, str(THREADS), str(run_dir), str(state)]
+    command += [FITTED_TEACHER, str(FITTED_REPETITIONS)]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
+    lines = [line for line in result.stdout.splitlines() if line.startswith("FITTED_RESULT ")]
+    if result.returncode != 0 or not lines:
+        raise RuntimeError(f"fitted view on {tree} failed:\n{result.stderr[-3000:]}")
+    return json.loads(lines[-1][len("FITTED_RESULT ") :])
+
+
+def bench_fitted() -> list[dict]:
+    """The official network's 400x300 test view with a trained real scene's geometry (see
+    FITTED_BASELINE_COMMIT), the baseline commit and this tree side by side, twice each."""
+    run_dir = RUNS / f"preset_{FITTED_TEACHER}"
+    if not (run_dir / "checkpoints" / "last.ckpt").exists():
+        bench_preset([FITTED_TEACHER])
+    state = RUNS / "view_fitted" / "official_fitted.pt"
+    fit = fit_official_to_run(run_dir, state)
+    print(f"fitted {fit}", flush=True)
+    before = fitted_view(commit_tree(FITTED_BASELINE_COMMIT), run_dir, state)
+    now = fitted_view(ROOT, run_dir, state)
+    row = {
+        "case": f"official DTU network fitted to the preset {FITTED_TEACHER} run on dtu_scan24, test view 0",
+        **fit,
+        "opaque_share": round(now["opaque_share"], 3),
+        "teacher_opaque_share": round(now["teacher_opaque_share"], 3),
+        "depth_median_abs_diff": round(now["depth_median_abs_diff"], 4),
+        f"commit_{FITTED_BASELINE_COMMIT}_s": " / ".join(f"{s:.1f}" for s in before["seconds"]),
+        "now_s": " / ".join(f"{s:.1f}" for s in now["seconds"]),
+        "speed_up": round(min(before["seconds"]) / min(now["seconds"]), 2),
+    }
+    print(f"fitted {row}", flush=True)
+    return [row]
+
+
 # The last commit before issue 14's work: its demo is the "today" of the issue's speed targets.
 BASELINE_COMMIT = "e7e2777"
 
@@ -453,10 +609,12 @@ PRESET_RUNS = {
 }  # fmt: skip
 
 
-def bench_preset() -> list[dict]:
-    """The two ``preset=cpu`` runs on dtu_scan24 end to end, stereo cues included."""
+def bench_preset(names: list[str] | None = None) -> list[dict]:
+    """The ``preset=cpu`` runs on dtu_scan24 (both, or those ``names``) end to end, stereo cues included."""
     rows = []
     for name, overrides in PRESET_RUNS.items():
+        if names is not None and name not in names:
+            continue
         run_dir = RUNS / f"preset_{name}"
         command = run_command(overrides, run_dir)
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -500,14 +658,15 @@ def table(rows: list[dict], columns: list[str]) -> str:
 
 # What a run without arguments measures; ``preset`` (~27 minutes) only when named.
 DEFAULT_SECTIONS = ("encoder", "train", "demo", "eval", "view")
+NAMED_SECTIONS = ("preset", "fitted")
 
 
 def main(argv: list[str]) -> int:
     sections = argv or list(DEFAULT_SECTIONS)
-    unknown = set(sections) - {*DEFAULT_SECTIONS, "preset"}
+    unknown = set(sections) - {*DEFAULT_SECTIONS, *NAMED_SECTIONS}
     if unknown:
         print(
-            f"unknown section(s) {sorted(unknown)}: {' | '.join([*DEFAULT_SECTIONS, 'preset'])}",
+            f"unknown section(s) {sorted(unknown)}: {' | '.join([*DEFAULT_SECTIONS, *NAMED_SECTIONS])}",
             file=sys.stderr,
         )
         return 2
@@ -531,6 +690,8 @@ def main(argv: list[str]) -> int:
         results["view"] = bench_view()
     if "preset" in sections:
         results["preset"] = bench_preset()
+    if "fitted" in sections:
+        results["fitted"] = bench_fitted()
     if "eval" in sections:
         demo_now = RUNS / "demo_now"
         if not (demo_now / "checkpoints" / "last.ckpt").exists():
@@ -582,6 +743,12 @@ def main(argv: list[str]) -> int:
         parts += ["", "## A 400x300 view of the official network at a trained sharpness", ""]
         columns = ["case", "occupied_fraction", f"commit_{VIEW_BASELINE_COMMIT}_s", "now_s", "speed_up"]
         parts.append(table(results["view"], columns))
+    if "fitted" in results:
+        parts += ["", "## A 400x300 test view of the official network with a trained scene's geometry", ""]
+        columns = ["case", "fit_steps", "fit_s", "near_surface_l1", "teacher_inv_s", "occupied_fraction"]
+        columns += ["opaque_share", "teacher_opaque_share", "depth_median_abs_diff"]
+        columns += [f"commit_{FITTED_BASELINE_COMMIT}_s", "now_s", "speed_up"]
+        parts.append(table(results["fitted"], columns))
     markdown = "\n".join(parts) + "\n"
     previous = (RESULTS / "speed.md").read_text() if (RESULTS / "speed.md").exists() else ""
     # The Memory section is memory_estimate.py's: kept as it is.

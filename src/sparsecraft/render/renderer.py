@@ -389,9 +389,15 @@ def shade_in_waves(
     normal_sum = torch.zeros((n_rays, 3), device=ray_indices.device, dtype=dtype)
     shaded = 0
     wave_of_sample = torch.div(rank, wave_steps, rounding_mode="floor")
-    for wave in range(int(wave_of_sample.max()) + 1):
+    # The samples grouped by wave, each wave's in their packed order (the sort is stable): a wave then
+    # reads its own samples only. Filtering all of the chunk's samples once per wave made the official
+    # network's view of a trained DTU scene about 10% slower.
+    by_wave = torch.argsort(wave_of_sample, stable=True)
+    wave_ends = torch.bincount(wave_of_sample).cumsum(0).tolist()
+    for wave, wave_end in enumerate(wave_ends):
+        wave_samples = by_wave[wave_ends[wave - 1] if wave else 0 : wave_end]
         alive = carried > threshold
-        selected = torch.nonzero((wave_of_sample == wave) & alive[ray_indices]).squeeze(1)
+        selected = wave_samples[alive[ray_indices[wave_samples]]]
         if selected.numel() == 0:
             if not bool(alive.any()):
                 break

@@ -28,6 +28,11 @@ namespace {
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 constexpr int64_t kPointChunk = 2048;
+// Points whose table entries one level's pass requests before it touches any of them, on levels whose
+// table is larger than a core's L2 cache (the official DTU grid: 4 MB a level, 1.5-1.8x faster forward,
+// 2.2x faster backward). Smaller levels (the demo's 512 KB) were no faster for it.
+constexpr int64_t kPrefetchBlock = 32;
+constexpr int64_t kPrefetchMinBytes = int64_t(1) << 20;
 // Feature counts above this need the torch encoder (the forward keeps one sum per feature on the stack).
 constexpr int kMaxFeatures = 16;
 
@@ -121,26 +126,63 @@ void check_inputs(const torch::Tensor& points, const torch::Tensor& table, int64
   TORCH_CHECK(table.size(1) <= kMaxFeatures, "fused hash grid: at most ", kMaxFeatures, " features per level");
 }
 
+// out_row (F,) = the trilinear sum of one point's 8 corner entries at one level.
+template <typename scalar_t, int kFeatures>
+inline void interpolate(const Corners<scalar_t>& corners, const scalar_t* table, int64_t features,
+                        scalar_t* out_row) {
+  scalar_t sum[kFeatures > 0 ? kFeatures : kMaxFeatures] = {};
+  for (int c = 0; c < 8; ++c) {
+    const scalar_t* entry = table + corners.index[c] * features;
+    for (int64_t f = 0; f < features; ++f) sum[f] += corners.weight[c] * entry[f];
+  }
+  for (int64_t f = 0; f < features; ++f) out_row[f] = sum[f];
+}
+
+// The 8 corner entries of one point at one level += their weights times grad_row (F,).
+template <typename scalar_t>
+inline void scatter(const Corners<scalar_t>& corners, const scalar_t* grad_row, scalar_t* grad_table,
+                    int64_t features) {
+  for (int c = 0; c < 8; ++c) {
+    scalar_t* entry = grad_table + corners.index[c] * features;
+    for (int64_t f = 0; f < features; ++f) entry[f] += corners.weight[c] * grad_row[f];
+  }
+}
+
+inline bool level_prefetched(const LevelLayout& layout, int64_t level, int64_t bytes_per_entry) {
+  return static_cast<int64_t>(layout.sizes[level]) * bytes_per_entry > kPrefetchMinBytes;
+}
+
 // One chunk of points, all levels [0, n_levels): out (P, row), level-major. kFeatures > 0 fixes the
 // feature count at compile time, so the per-corner loop keeps its sums in registers.
 template <typename scalar_t, int kFeatures>
 void forward_chunk(const LevelLayout& layout, const scalar_t* points, const scalar_t* table, scalar_t* out,
                    int64_t begin, int64_t end, int64_t n_levels, int64_t n_features, int64_t row) {
   const int64_t features = kFeatures > 0 ? kFeatures : n_features;
-  Corners<scalar_t> corners;
+  Corners<scalar_t> corners[kPrefetchBlock];
   for (int64_t level = 0; level < n_levels; ++level) {
     const scalar_t scale = static_cast<scalar_t>(layout.scales[level]);
     const bool dense = level < layout.n_dense;
-    for (int64_t p = begin; p < end; ++p) {
-      level_corners(points + 3 * p, scale, dense, layout.resolutions[level], layout.sizes[level],
-                    layout.offsets[level], corners);
-      scalar_t sum[kFeatures > 0 ? kFeatures : kMaxFeatures] = {};
-      for (int c = 0; c < 8; ++c) {
-        const scalar_t* entry = table + corners.index[c] * features;
-        for (int64_t f = 0; f < features; ++f) sum[f] += corners.weight[c] * entry[f];
+    const uint32_t resolution = layout.resolutions[level], size = layout.sizes[level];
+    const int64_t offset = layout.offsets[level];
+    if (!level_prefetched(layout, level, features * int64_t(sizeof(scalar_t)))) {
+      for (int64_t p = begin; p < end; ++p) {
+        level_corners(points + 3 * p, scale, dense, resolution, size, offset, corners[0]);
+        interpolate<scalar_t, kFeatures>(corners[0], table, features, out + p * row + level * features);
       }
-      scalar_t* out_row = out + p * row + level * features;
-      for (int64_t f = 0; f < features; ++f) out_row[f] = sum[f];
+      continue;
+    }
+    // First a block's corners, each entry's cache line requested as soon as its index is known, then
+    // the sums: a large level's reads miss the caches, and issued together their latencies overlap
+    // instead of adding up one point after another.
+    for (int64_t block = begin; block < end; block += kPrefetchBlock) {
+      const int64_t block_size = std::min<int64_t>(kPrefetchBlock, end - block);
+      for (int64_t i = 0; i < block_size; ++i) {
+        level_corners(points + 3 * (block + i), scale, dense, resolution, size, offset, corners[i]);
+        for (int c = 0; c < 8; ++c) __builtin_prefetch(table + corners[i].index[c] * features);
+      }
+      for (int64_t i = 0; i < block_size; ++i) {
+        interpolate<scalar_t, kFeatures>(corners[i], table, features, out + (block + i) * row + level * features);
+      }
     }
   }
 }
@@ -153,18 +195,30 @@ void backward_stripe(const LevelLayout& layout, const scalar_t* points, const sc
                      scalar_t* grad_table, int64_t n_points, int64_t stripe, int64_t n_stripes,
                      int64_t n_levels, int64_t n_features) {
   const int64_t features = kFeatures > 0 ? kFeatures : n_features;
-  Corners<scalar_t> corners;
+  Corners<scalar_t> corners[kPrefetchBlock];
   for (int64_t level = stripe; level < n_levels; level += n_stripes) {
     const scalar_t scale = static_cast<scalar_t>(layout.scales[level]);
     const bool dense = level < layout.n_dense;
+    const uint32_t resolution = layout.resolutions[level], size = layout.sizes[level];
+    const int64_t offset = layout.offsets[level];
     const scalar_t* level_grad = grad + level * n_points * features;
-    for (int64_t p = 0; p < n_points; ++p) {
-      const scalar_t* grad_row = level_grad + p * features;
-      level_corners(points + 3 * p, scale, dense, layout.resolutions[level], layout.sizes[level],
-                    layout.offsets[level], corners);
-      for (int c = 0; c < 8; ++c) {
-        scalar_t* entry = grad_table + corners.index[c] * features;
-        for (int64_t f = 0; f < features; ++f) entry[f] += corners.weight[c] * grad_row[f];
+    if (!level_prefetched(layout, level, features * int64_t(sizeof(scalar_t)))) {
+      for (int64_t p = 0; p < n_points; ++p) {
+        level_corners(points + 3 * p, scale, dense, resolution, size, offset, corners[0]);
+        scatter(corners[0], level_grad + p * features, grad_table, features);
+      }
+      continue;
+    }
+    // As in the forward, the block's entries are requested (for writing) before any is updated; the
+    // updates keep the points' order, so the sums are the same.
+    for (int64_t block = 0; block < n_points; block += kPrefetchBlock) {
+      const int64_t block_size = std::min<int64_t>(kPrefetchBlock, n_points - block);
+      for (int64_t i = 0; i < block_size; ++i) {
+        level_corners(points + 3 * (block + i), scale, dense, resolution, size, offset, corners[i]);
+        for (int c = 0; c < 8; ++c) __builtin_prefetch(grad_table + corners[i].index[c] * features, 1);
+      }
+      for (int64_t i = 0; i < block_size; ++i) {
+        scatter(corners[i], level_grad + (block + i) * features, grad_table, features);
       }
     }
   }
