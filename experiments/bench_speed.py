@@ -355,7 +355,7 @@ def fit_official_to_run(run_dir: Path, out: Path) -> dict:
         "fit_steps": FIT_STEPS,
         "fit_s": round(seconds, 1),
         "near_surface_l1": round(near_error, 5),
-        "teacher_inv_s": round(float(teacher.inv_s), 1),
+        "teacher_inv_s": round(float(teacher.inv_s.detach()), 1),
         "occupied_fraction": round(student.occupancy_grid.occupied_fraction(), 4),
     }
 
@@ -413,7 +413,8 @@ def fitted_view(tree: Path, run_dir: Path, state: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
     command = [sys.executable, "-c", FITTED_VIEW_SCRIPT, str(THREADS), str(run_dir), str(state)]
     command += [FITTED_TEACHER, str(FITTED_REPETITIONS)]
-    result = subprocess.run(command, capture_output=True, text=True, cwd=tree, env=env)
+    # cwd: the teacher run's config names its data relative to the repository root.
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env)
     lines = [line for line in result.stdout.splitlines() if line.startswith("FITTED_RESULT ")]
     if result.returncode != 0 or not lines:
         raise RuntimeError(f"fitted view on {tree} failed:\n{result.stderr[-3000:]}")
