@@ -73,6 +73,19 @@ def test_fused_matches_torch_in_float64_outside_the_cube_and_with_masking():
     torch.testing.assert_close(grad, expected_grad, rtol=1e-12, atol=1e-12)
 
 
+def test_fused_matches_torch_in_float64_on_levels_the_kernel_prefetches():
+    # 2^17 entries of 2 float64 features: 2 MB a hashed level, above the kernel's 1 MiB prefetch threshold
+    # (the float32 "dtu" case above covers it in single precision); 1003 points end in a partial block.
+    config = dict(n_levels=4, log2_hashmap_size=17, base_resolution=16, finest_resolution=1024)
+    reference, fused = twin_grids(config, dtype=torch.float64)
+    points = sample_points(999, torch.float64)
+    upstream = torch.randn(points.shape[0], reference.output_dim, dtype=torch.float64)
+    expected_out, expected_grad = values_and_table_gradients(reference, points, upstream)
+    out, grad = values_and_table_gradients(fused, points, upstream)
+    torch.testing.assert_close(out, expected_out, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grad, expected_grad, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.slow
 def test_fused_table_gradient_passes_gradcheck():
     _, fused = twin_grids(MIXED, dtype=torch.float64)
