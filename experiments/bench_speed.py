@@ -3,7 +3,7 @@
     python experiments/bench_speed.py            # everything (about 22 minutes on 2 idle cores)
     python experiments/bench_speed.py encoder    # one section: encoder | train | demo | eval | view
     python experiments/bench_speed.py preset     # the two preset=cpu runs on dtu_scan24 (~27 minutes)
-    python experiments/bench_speed.py fitted     # the official network's view of a trained scene (~5 min)
+    python experiments/bench_speed.py fitted     # the official network's view of a trained scene (~7 min)
 
 Sections:
 - encoder: hash-grid forward + backward (M points/s), pure torch against the fused C++ encoder, at the
@@ -330,8 +330,8 @@ def fit_official_to_run(run_dir: Path, out: Path) -> dict:
     def points(n_near: int, n_uniform: int) -> torch.Tensor:
         cells = occupied[torch.randint(len(occupied), (n_near,), generator=generator)]
         near = teacher.occupancy_grid.random_points_in_cells(cells, generator=generator)
-        uniform = torch.rand(n_uniform, 3, generator=generator) * 2.0 - 1.0
-        return torch.cat([near, uniform]) * teacher.radius
+        uniform = (torch.rand(n_uniform, 3, generator=generator) * 2.0 - 1.0) * teacher.radius
+        return torch.cat([near, uniform])  # the grid's points are in scene units already
 
     started = time.perf_counter()
     for _ in range(FIT_STEPS):

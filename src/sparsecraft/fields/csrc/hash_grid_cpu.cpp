@@ -29,8 +29,8 @@ constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 constexpr int64_t kPointChunk = 2048;
 // Points whose table entries one level's pass requests before it touches any of them, on levels whose
-// table is larger than a core's L2 cache (the official DTU grid: 4 MB a level, 1.5-1.8x faster forward,
-// 2.2x faster backward). Smaller levels (the demo's 512 KB) were no faster for it.
+// table is larger than a core's L2 cache (the official DTU grid: 4 MB a level, 1.3-1.8x faster forward,
+// 1.5-2.2x faster backward). Smaller levels (the demo's 512 KB) were no faster for it.
 constexpr int64_t kPrefetchBlock = 32;
 constexpr int64_t kPrefetchMinBytes = int64_t(1) << 20;
 // Feature counts above this need the torch encoder (the forward keeps one sum per feature on the stack).
