@@ -361,8 +361,9 @@ def fit_official_to_run(run_dir: Path, out: Path) -> dict:
 
 
 # Run in a subprocess on a source tree (PYTHONPATH), as VIEW_SCRIPT: argv = threads, run dir of the
-# teacher, fitted state dict, experiment, repetitions. Prints the seconds of each repetition and, for
-# the fitted network and the teacher, the share of pixels with opacity above 0.5 and their depths.
+# teacher, fitted state dict, experiment, repetitions, compare (1 or 0). Prints the seconds of each
+# repetition and, with compare, how the fitted network's view agrees with the teacher's own render: the
+# shares of pixels with opacity above 0.5 and the median depth difference where both are.
 FITTED_VIEW_SCRIPT = """
 import json, sys, time
 from pathlib import Path
@@ -394,25 +395,25 @@ for _ in range(int(sys.argv[5])):
     started = time.perf_counter()
     view = model.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
     seconds.append(time.perf_counter() - started)
-teacher, _ = load_model(run_dir, run_dir / "checkpoints" / "last.ckpt")
-reference = teacher.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=torch.zeros(3))
-both = (view.opacity > 0.5) & (reference.opacity > 0.5)
-result = {
-    "seconds": seconds,
-    "opaque_share": float((view.opacity > 0.5).float().mean()),
-    "teacher_opaque_share": float((reference.opacity > 0.5).float().mean()),
-    "depth_median_abs_diff": float((view.depth - reference.depth)[both].abs().median()),
-}
+result = {"seconds": seconds}
+if sys.argv[6] == "1":
+    teacher, _ = load_model(run_dir, run_dir / "checkpoints" / "last.ckpt")
+    black = torch.zeros(3)
+    reference = teacher.render_image(origins, directions, cos_anneal_ratio=1.0, background_color=black)
+    both = (view.opacity > 0.5) & (reference.opacity > 0.5)
+    result["opaque_share"] = float((view.opacity > 0.5).float().mean())
+    result["teacher_opaque_share"] = float((reference.opacity > 0.5).float().mean())
+    result["depth_median_abs_diff"] = float((view.depth - reference.depth)[both].abs().median())
 print("FITTED_RESULT " + json.dumps(result))
 """
 FITTED_REPETITIONS = 2
 
 
-def fitted_view(tree: Path, run_dir: Path, state: Path) -> dict:
-    """FITTED_VIEW_SCRIPT's result on the sources of ``tree``."""
+def fitted_view(tree: Path, run_dir: Path, state: Path, compare: bool) -> dict:
+    """FITTED_VIEW_SCRIPT's result on the sources of ``tree`` (with the teacher comparison: ``compare``)."""
     env = dict(os.environ, PYTHONPATH=str(tree / "src"), OMP_NUM_THREADS=str(THREADS))
     command = [sys.executable, "-c", FITTED_VIEW_SCRIPT, str(THREADS), str(run_dir), str(state)]
-    command += [FITTED_TEACHER, str(FITTED_REPETITIONS)]
+    command += [FITTED_TEACHER, str(FITTED_REPETITIONS), "1" if compare else "0"]
     # cwd: the teacher run's config names its data relative to the repository root.
     result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env)
     lines = [line for line in result.stdout.splitlines() if line.startswith("FITTED_RESULT ")]
@@ -430,8 +431,9 @@ def bench_fitted() -> list[dict]:
     state = RUNS / "view_fitted" / "official_fitted.pt"
     fit = fit_official_to_run(run_dir, state)
     print(f"fitted {fit}", flush=True)
-    before = fitted_view(commit_tree(FITTED_BASELINE_COMMIT), run_dir, state)
-    now = fitted_view(ROOT, run_dir, state)
+    # The teacher's render and the agreement do not depend on the tree: this tree's run alone makes them.
+    before = fitted_view(commit_tree(FITTED_BASELINE_COMMIT), run_dir, state, compare=False)
+    now = fitted_view(ROOT, run_dir, state, compare=True)
     row = {
         "case": f"official DTU network fitted to the preset {FITTED_TEACHER} run on dtu_scan24, test view 0",
         **fit,

@@ -393,9 +393,7 @@ def shade_in_waves(
     # reads its own samples only. Filtering all of the chunk's samples once per wave made the official
     # network's view of a trained DTU scene about 10% slower.
     by_wave = torch.argsort(wave_of_sample, stable=True)
-    wave_ends = torch.bincount(wave_of_sample).cumsum(0).tolist()
-    for wave, wave_end in enumerate(wave_ends):
-        wave_samples = by_wave[wave_ends[wave - 1] if wave else 0 : wave_end]
+    for wave_samples in torch.split(by_wave, torch.bincount(wave_of_sample).tolist()):
         alive = carried > threshold
         selected = wave_samples[alive[ray_indices[wave_samples]]]
         if selected.numel() == 0:
