@@ -123,7 +123,9 @@ def run_case(name: str) -> dict:
         "scene": scene,
         "views": VIEW_NUMBERS[views],
         "protocol": protocol,
-        "command": "python -m sparsecraft.run " + " ".join(overrides(scene, views, protocol)),
+        # As run from the repository root: the data path relative to it, not this machine's.
+        "command": "python -m sparsecraft.run "
+        + " ".join(overrides(scene, views, protocol)).replace(str(SHARED), "../shared"),
         "wall_s": round(wall, 1),
         "fit_s": round(metrics["time/fit_s"], 1),
         "steps": metrics["global_step"],

@@ -11,6 +11,11 @@ figure in the second decimal) and the masked PSNR over the framed pixels alone. 
 surface from outside, so a pixel counted as framed can still be one the training views see at a grazing
 angle or not at all (occluded).
 
+Two more columns say where the rest goes: ``empty`` is the share of the masked squared error on pixels the
+render leaves empty (every channel at most ``EMPTY_LEVEL`` where the ground truth is not dark: geometry
+missing from the reconstruction, at the silhouette or inside it), and ``bias`` is the mean signed colour
+error over the mask (prediction minus ground truth: a view rendered too bright or too dark).
+
 Results: ``experiments/results/coverage.json`` and ``.md`` (the last run analysed).
 """
 
@@ -39,6 +44,10 @@ from sparsecraft.scene.visual_hull import (
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
+# A rendered pixel counts as empty when all its channels are at most this and the ground truth's mean is
+# above DARK_TARGET (the test renders composite on black).
+EMPTY_LEVEL = 0.02
+DARK_TARGET = 0.05
 
 
 def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
@@ -71,12 +80,16 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
         framed = in_training_frustum(entry)
         unframed = torch.zeros_like(mask)
         unframed[mask] = hit & ~framed
+        squared = (pred - target).pow(2).mean(dim=-1)
+        empty = mask & (pred.amax(dim=-1) <= EMPTY_LEVEL) & (target.mean(dim=-1) > DARK_TARGET)
         rows.append(
             {
                 "view": int(test.view_ids[index]),
                 "unframed_share": float(unframed[mask].float().mean()),
                 "masked_psnr": float(psnr(pred, target, mask)),
                 "framed_masked_psnr": float(psnr(pred, target, mask & ~unframed)),
+                "empty_error_share": float(squared[empty].sum() / squared[mask].sum()),
+                "colour_bias": float((pred - target)[mask].mean()),
             }
         )
     return rows
@@ -94,7 +107,8 @@ def main(argv: list[str]) -> int:
     def line(label: object, row: dict) -> str:
         return (
             f"| {label} | {row['unframed_share']:.3f} | {row['masked_psnr']:.2f} "
-            f"| {row['framed_masked_psnr']:.2f} |"
+            f"| {row['framed_masked_psnr']:.2f} | {row['empty_error_share']:.3f} "
+            f"| {row['colour_bias']:+.3f} |"
         )
 
     command = f"python experiments/psnr_by_coverage.py {args.run_dir}"
@@ -103,10 +117,11 @@ def main(argv: list[str]) -> int:
         "",
         f"Visual hull of all the scene's masks on {args.resolution}^3 voxels, inside the bounding sphere. "
         "`outside` = share of the test mask's pixels whose ray first enters the hull outside every "
-        "training image.",
+        "training image. `empty` = share of the masked squared error on pixels the render leaves empty; "
+        "`bias` = mean signed colour error over the mask.",
         "",
-        "| view | outside | masked PSNR | masked PSNR, framed pixels only |",
-        "|---|---|---|---|",
+        "| view | outside | masked PSNR | masked PSNR, framed pixels only | empty | bias |",
+        "|---|---|---|---|---|---|",
         *[line(row["view"], row) for row in rows],
         line("mean", mean),
     ]
