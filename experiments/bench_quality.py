@@ -61,7 +61,9 @@ def overrides(scene: str, views: str, protocol: str) -> list[str]:
     chosen = [
         f"+experiment={EXPERIMENTS[views]}",
         "preset=cpu",
-        f"data.root={SHARED / 'data' / scene}",
+        # Relative to the repository root, where every run starts (as bench_speed's): the recorded
+        # command then reads the same on any machine.
+        f"data.root=../shared/data/{scene}",
         f"data.views={views}",
         "data.downscale=1",
         "data.test_view_spec=dtu_nvs_test",
@@ -123,9 +125,7 @@ def run_case(name: str) -> dict:
         "scene": scene,
         "views": VIEW_NUMBERS[views],
         "protocol": protocol,
-        # As run from the repository root: the data path relative to it, not this machine's.
-        "command": "python -m sparsecraft.run "
-        + " ".join(overrides(scene, views, protocol)).replace(str(SHARED), "../shared"),
+        "command": "python -m sparsecraft.run " + " ".join(overrides(scene, views, protocol)),
         "wall_s": round(wall, 1),
         "fit_s": round(metrics["time/fit_s"], 1),
         "steps": metrics["global_step"],
