@@ -477,7 +477,7 @@ def run_demo(label: str, extra: list[str], tree: Path = ROOT) -> dict:
         "test_s": round(metrics["time/test_s"], 1),
         "chamfer": metrics.get("mesh/overall"),
         "psnr": metrics.get("test/psnr"),
-        "run_dir": str(run_dir),
+        "run_dir": str(run_dir.relative_to(ROOT)),
     }
     print(f"demo {label}: {row}", flush=True)
     return row
