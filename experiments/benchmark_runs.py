@@ -79,9 +79,11 @@ def run_one(name: str, overrides: list[str], suite: str) -> dict:
     if result.returncode != 0:
         raise RuntimeError(f"{name} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    # The recorded files are named from the repository root, so the JSON holds no machine's folders.
-    if "mesh/path" in metrics:
-        metrics["mesh/path"] = str(Path(metrics["mesh/path"]).relative_to(ROOT))
+    # The recorded files are named from the repository root, so the JSON holds no machine's folders
+    # (a run without a mesh export records "none", which stays as it is).
+    mesh_path = Path(metrics.get("mesh/path", "none"))
+    if mesh_path.is_absolute():
+        metrics["mesh/path"] = str(mesh_path.relative_to(ROOT))
     rss = re.search(r"Maximum resident set size \(kbytes\): (\d+)", result.stderr)
     steps = metrics.get("global_step", 0)
     samples = mean_samples_per_step(run_dir)
