@@ -232,7 +232,11 @@ class SparseCraftSystem(L.LightningModule):
             extra_points=torch.cat(extra) if extra else None,
         )
         n_eikonal = 0 if eikonal_points is None else eikonal_points.shape[0]
-        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out.rgb, rays.rgb)}
+        # With masks the target outside them must be the colour an empty pixel renders, the step's
+        # background: data.use_masks=true with the system's random background (no protocol=masked)
+        # would otherwise ask for black through a random background, which no geometry can give.
+        target = rays.target_on(background)
+        terms: dict[str, torch.Tensor] = {"rgb": loss_terms.rgb_l1(out.rgb, target)}
         if weights["eikonal"] > 0:
             gradients = [out.sample_gradients]
             if eikonal_points is not None:
@@ -261,7 +265,7 @@ class SparseCraftSystem(L.LightningModule):
             self.log("train/loss", loss.detach(), prog_bar=True, on_step=True)
             for name, value in terms.items():
                 self.log(f"train/{name}", value.detach(), on_step=True)
-            psnr = -10 * torch.log10(((out.rgb - rays.rgb) ** 2).mean().detach())
+            psnr = -10 * torch.log10(((out.rgb - target) ** 2).mean().detach())
             self.log("train/psnr", psnr, prog_bar=True)
             self.log("train/inv_s", self.model.inv_s.detach(), on_step=True)
             self.log("train/num_rays", float(self.num_rays), on_step=True)

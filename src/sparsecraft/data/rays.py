@@ -21,6 +21,14 @@ class TrainingRays:
     view: torch.Tensor
     mask: torch.Tensor | None = None
 
+    def target_on(self, background: torch.Tensor) -> torch.Tensor:
+        """The target colours (R, 3) with the pixels outside the mask set to ``background`` (3,); without
+        masks the colours as they are."""
+        if self.mask is None:
+            return self.rgb
+        inside = self.mask[:, None]
+        return self.rgb * inside + background * (1.0 - inside)
+
 
 class TrainRaySampler:
     """Draws rays with independent random image and pixel indices (``batch_image_sampling``).
