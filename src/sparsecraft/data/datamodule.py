@@ -15,7 +15,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from sparsecraft import progress
-from sparsecraft.data.rays import TrainRaySampler
+from sparsecraft.data.rays import TrainRaySampler, on_background
 from sparsecraft.errors import ConfigError
 from sparsecraft.scene.scene import Scene
 from sparsecraft.scene.splits import evenly_spread, resolve_views, test_views
@@ -202,8 +202,7 @@ class SceneDataModule(L.LightningDataModule):
         training background when training uses masks, so both sides of the comparison agree."""
         image = scene.images[index]
         if self.use_masks and scene.masks is not None:
-            inside = scene.masks[index][..., None].to(image.dtype)
-            image = image * inside + self.mask_background * (1.0 - inside)
+            image = on_background(image, scene.masks[index], self.mask_background)
         return image
 
     @property

@@ -10,6 +10,14 @@ from sparsecraft.render.rng import random_integers
 from sparsecraft.scene.cameras import invert_rigid, rays_from_pixels
 
 
+def on_background(
+    colours: torch.Tensor, inside: torch.Tensor, background: torch.Tensor | float
+) -> torch.Tensor:
+    """colours (..., 3) where ``inside`` (...,) is 1 and ``background`` (3,) or a scalar where it is 0."""
+    inside = inside[..., None].to(colours.dtype)
+    return colours * inside + background * (1.0 - inside)
+
+
 @dataclass
 class TrainingRays:
     """A batch of R training rays: origins (R, 3), unit directions (R, 3), target colours rgb (R, 3), the
@@ -26,8 +34,7 @@ class TrainingRays:
         masks the colours as they are."""
         if self.mask is None:
             return self.rgb
-        inside = self.mask[:, None]
-        return self.rgb * inside + background * (1.0 - inside)
+        return on_background(self.rgb, self.mask, background)
 
 
 class TrainRaySampler:
@@ -80,5 +87,5 @@ class TrainRaySampler:
         if not self.use_masks:
             return TrainingRays(origins, directions, rgb, view)
         inside = self.masks[view, row, col].float()
-        rgb = rgb * inside[:, None] + self.mask_background * (1.0 - inside[:, None])
+        rgb = on_background(rgb, inside, self.mask_background)
         return TrainingRays(origins, directions, rgb, view, mask=inside)
