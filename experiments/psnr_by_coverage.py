@@ -14,7 +14,9 @@ angle or not at all (occluded).
 Two more columns say where the rest goes: ``empty`` is the share of the masked squared error on pixels the
 render leaves empty (every channel at most ``EMPTY_LEVEL`` where the ground truth is not dark: geometry
 missing from the reconstruction, at the silhouette or inside it), and ``bias`` is the mean signed colour
-error over the mask (prediction minus ground truth: a view rendered too bright or too dark).
+error over the mask (prediction minus ground truth: a view rendered too bright or too dark). ``edge`` is
+the share of the masked squared error on the mask's outermost pixels (those with one of their eight
+neighbours outside it): a silhouette drawn too small or too soft.
 
 Results: ``experiments/results/coverage.json`` and ``.md`` (the last run analysed).
 """
@@ -27,6 +29,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import scipy.ndimage
 import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
@@ -82,6 +85,8 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
         unframed[mask] = hit & ~framed
         squared = (pred - target).pow(2).mean(dim=-1)
         empty = mask & (pred.amax(dim=-1) <= EMPTY_LEVEL) & (target.mean(dim=-1) > DARK_TARGET)
+        interior = scipy.ndimage.binary_erosion(mask.numpy(), structure=np.ones((3, 3), bool))
+        edge = mask & ~torch.from_numpy(interior)
         rows.append(
             {
                 "view": int(test.view_ids[index]),
@@ -89,6 +94,7 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
                 "masked_psnr": float(psnr(pred, target, mask)),
                 "framed_masked_psnr": float(psnr(pred, target, mask & ~unframed)),
                 "empty_error_share": float(squared[empty].sum() / squared[mask].sum()),
+                "edge_error_share": float(squared[edge].sum() / squared[mask].sum()),
                 "colour_bias": float((pred - target)[mask].mean()),
             }
         )
@@ -108,7 +114,7 @@ def main(argv: list[str]) -> int:
         return (
             f"| {label} | {row['unframed_share']:.3f} | {row['masked_psnr']:.2f} "
             f"| {row['framed_masked_psnr']:.2f} | {row['empty_error_share']:.3f} "
-            f"| {row['colour_bias']:+.3f} |"
+            f"| {row['edge_error_share']:.3f} | {row['colour_bias']:+.3f} |"
         )
 
     command = f"python experiments/psnr_by_coverage.py {args.run_dir}"
@@ -118,10 +124,10 @@ def main(argv: list[str]) -> int:
         f"Visual hull of all the scene's masks on {args.resolution}^3 voxels, inside the bounding sphere. "
         "`outside` = share of the test mask's pixels whose ray first enters the hull outside every "
         "training image. `empty` = share of the masked squared error on pixels the render leaves empty; "
-        "`bias` = mean signed colour error over the mask.",
+        "`edge` = the same on the mask's outermost pixels; `bias` = mean signed colour error over the mask.",
         "",
-        "| view | outside | masked PSNR | masked PSNR, framed pixels only | empty | bias |",
-        "|---|---|---|---|---|---|",
+        "| view | outside | masked PSNR | masked PSNR, framed pixels only | empty | edge | bias |",
+        "|---|---|---|---|---|---|---|",
         *[line(row["view"], row) for row in rows],
         line("mean", mean),
     ]

@@ -270,3 +270,12 @@ def test_the_plain_experiment_is_composed_once_per_process_and_read_only():
     assert first.trainer.max_steps == 4000
     with pytest.raises(ReadonlyConfigError):
         first.trainer.max_steps = 1
+
+
+@pytest.mark.parametrize("experiment", ["dtu_3view", "dtu_nvs_3view"])
+def test_cpu_preset_keeps_the_systems_eikonal_points_and_taylor_pairs(experiment):
+    # Cut for speed they cost dtu_scan24 0.1-0.7 dB of masked PSNR (quality.md, twentieth stop).
+    official = compose_with([f"+experiment={experiment}", "data.root=x"])
+    cpu = overlaid([f"+experiment={experiment}", "preset=cpu", "data.root=x"])
+    for key in ("eikonal_uniform_points", "taylor_pairs"):
+        assert cpu.system[key] == official.system[key], key

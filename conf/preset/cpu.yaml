@@ -29,8 +29,11 @@ model:
     # Faster forgetting than nerfacc's 0.95: cells are freed within ~200 steps of a short run.
     ema_decay: 0.6
 system:
-  eikonal_uniform_points: 512
-  taylor_pairs: 1024
+  # The system's uniform eikonal points (4096) and Taylor pairs (5000) are not cut: the uniform points
+  # are the eikonal term's only hold on space no training ray samples (~40% of its mean beside the
+  # preset's ~6000 ray samples; cut to 512, ~8%), and the pairs carry the cues. On dtu_scan24 25,22,28
+  # (protocol=masked) the cut counts (512 / 1024) gave masked PSNR 20.38 / 20.53 dB against 21.11 /
+  # 20.63 (seeds 42 / 1) for 0.52-0.55x the fit time (quality.md, twentieth stop).
   rays:
     initial_rays: 256
     max_rays: 1024
