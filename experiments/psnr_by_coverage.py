@@ -85,7 +85,8 @@ def coverage_rows(run_dir: Path, resolution: int) -> list[dict]:
         unframed[mask] = hit & ~framed
         squared = (pred - target).pow(2).mean(dim=-1)
         empty = mask & (pred.amax(dim=-1) <= EMPTY_LEVEL) & (target.mean(dim=-1) > DARK_TARGET)
-        interior = scipy.ndimage.binary_erosion(mask.numpy(), structure=np.ones((3, 3), bool))
+        # border_value=1: an object cut by the image's border has no silhouette there.
+        interior = scipy.ndimage.binary_erosion(mask.numpy(), structure=np.ones((3, 3), bool), border_value=1)
         edge = mask & ~torch.from_numpy(interior)
         rows.append(
             {
